@@ -1,0 +1,199 @@
+"""Goal-conditioned SAC on torchrl's ``SACLoss``, with HER and the AIM reward.
+
+Factories in the style of torchrl's sota-implementations: :func:`make_sac_agent` builds the
+actor, the twin Q-network, ``SACLoss``, the target updater and the optimisers;
+:func:`make_her_replay_buffer` the ``HERReplayBuffer``; :func:`make_aim` the AIM potential, its
+loss and a buffer of recent transitions to train it on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import HERReplayBuffer, LazyTensorStorage
+from torchrl.envs import EnvBase
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from pidcrl.mazes import MazeSpec
+from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
+from pidcrl.objectives import AIMLoss, make_aim_potential
+
+__all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_replay_buffer", "make_aim", "success_reward"]
+
+
+@dataclass
+class SACConfig:
+    """SAC settings. Defaults are the reference's (``shared/reference.md`` section 6), except the
+    compact networks (2 x 256 instead of 3 x 512) and batch (256 instead of 512) that fit a
+    2-core CPU (see ``docs/benchmarks.md``)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    batch_size: int = 256
+    lr: float = 1e-4
+    gamma: float = 0.99
+    tau: float = 0.01
+    alpha_init: float = 0.3
+    target_entropy: float = -2.0
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    actor_update_every: int = 2
+    utd_ratio: float = 1.0
+    init_random_frames: int = 2000
+    buffer_size: int = 500_000
+    her_ratio: float = 0.8
+
+
+@dataclass
+class AIMConfig:
+    """AIM settings (reference values)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    penalty_coef: float = 25.0
+    margin: float = 0.1
+    lr: float = 1e-4
+    updates: int = 10
+    every_frames: int = 1000
+    batch_size: int = 512
+    buffer_size: int = 10_000
+
+
+@dataclass
+class SACAgent:
+    """Everything one SAC learner holds."""
+
+    actor: ProbabilisticActor
+    qvalue: ValueOperator
+    loss: SACLoss
+    target_updater: SoftUpdate
+    optim_actor: torch.optim.Optimizer
+    optim_critic: torch.optim.Optimizer
+    optim_alpha: torch.optim.Optimizer
+    config: SACConfig
+    num_updates: int = field(default=0)
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One SAC update on a batch whose ``("next", "reward")`` is already the training reward.
+
+        The critic is updated every call, the actor, temperature and target networks every
+        ``actor_update_every`` calls (the reference's schedule).
+        """
+        update_actor = self.num_updates % self.config.actor_update_every == 0
+        losses = self.loss(batch)
+        self.optim_critic.zero_grad(set_to_none=True)
+        if update_actor:
+            self.optim_actor.zero_grad(set_to_none=True)
+            self.optim_alpha.zero_grad(set_to_none=True)
+            (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
+            self.optim_actor.step()
+            self.optim_alpha.step()
+        else:
+            losses["loss_qvalue"].backward()
+        self.optim_critic.step()
+        if update_actor:
+            self.target_updater.step()
+        self.num_updates += 1
+        return {k: float(v) for k, v in losses.items() if k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
+
+
+def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:
+    """Builds actor, twin Q, ``SACLoss``, soft target updates and optimisers for a maze env."""
+    cfg = config or SACConfig()
+    act_dim = env.action_spec.shape[-1]
+    obs_s, goal_s = observation_scaler(spec), position_scaler(spec)
+    actor_net = torch.nn.Sequential(
+        GoalConditionedMLP(scalers=[obs_s, goal_s], in_features=[6, 2], out_features=2 * act_dim, hidden=cfg.hidden),
+        BoundedLogStdNormalParams(log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(_Splat(actor_net), in_keys=["observation", "desired_goal"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=env.full_action_spec_unbatched["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+    )
+    q_net = GoalConditionedMLP(
+        scalers=[observation_scaler(spec), position_scaler(spec), None], in_features=[6, 2, act_dim], out_features=1,
+        hidden=cfg.hidden,
+    )
+    qvalue = ValueOperator(q_net, in_keys=["observation", "desired_goal", "action"])
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        alpha_init=cfg.alpha_init,
+        target_entropy=cfg.target_entropy,
+        delay_qvalue=True,
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    target_updater = SoftUpdate(loss, tau=cfg.tau)
+    critic_params = list(loss.qvalue_network_params.flatten_keys().values())
+    actor_params = list(loss.actor_network_params.flatten_keys().values())
+    return SACAgent(
+        actor=actor,
+        qvalue=qvalue,
+        loss=loss,
+        target_updater=target_updater,
+        optim_actor=torch.optim.Adam(actor_params, lr=cfg.lr),
+        optim_critic=torch.optim.Adam(critic_params, lr=cfg.lr),
+        optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.lr),
+        config=cfg,
+    )
+
+
+class _Splat(torch.nn.Module):
+    """Calls a ``GoalConditionedMLP`` + param head with several inputs."""
+
+    def __init__(self, seq: torch.nn.Sequential):
+        super().__init__()
+        self.mlp, self.head = seq[0], seq[1]
+
+    def forward(self, *inputs):
+        return self.head(self.mlp(*inputs))
+
+
+def success_reward(spec: MazeSpec):
+    """The env's sparse reward as a function of a transition TensorDict (for HER relabelling)."""
+
+    def reward_fn(td: TensorDictBase) -> torch.Tensor:
+        d = (td.get(("next", "achieved_goal")) - td.get(("next", "desired_goal"))).norm(dim=-1, keepdim=True)
+        return (d <= spec.distance_threshold).to(torch.float32)
+
+    return reward_fn
+
+
+def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None,
+                           batch_size: int | None = None) -> HERReplayBuffer:
+    """A 1-D ``HERReplayBuffer`` with "future" relabelling from the next achieved goals.
+
+    Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch).
+    ``capacity`` and ``batch_size`` default to the SAC config's.
+    """
+    cfg = config or SACConfig()
+    return HERReplayBuffer(
+        success_reward(spec),
+        her_ratio=cfg.her_ratio,
+        strategy="future",
+        achieved_goal_key=("next", "achieved_goal"),
+        storage=LazyTensorStorage(capacity or cfg.buffer_size),
+        batch_size=batch_size or cfg.batch_size,
+    )
+
+
+def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACConfig | None = None
+             ) -> tuple[AIMLoss, torch.optim.Optimizer, HERReplayBuffer]:
+    """The AIM loss (with its potential), its optimiser and a HER buffer of recent transitions.
+
+    AIM is trained on relabelled goals too, so that the reward it gives SAC's relabelled
+    batches comes from goals it has seen.
+    """
+    cfg = config or AIMConfig()
+    loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin)
+    optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, batch_size=cfg.batch_size)
+    return loss, optim, buffer

@@ -1,0 +1,166 @@
+"""Run configuration: nested dataclasses, ``key=value`` overrides, JSON round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from pidcrl.agent import AIMConfig, SACConfig
+from pidcrl.mazes import get_maze
+
+__all__ = ["TrainConfig", "apply_overrides", "ConfigError"]
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration mistake; the message names the fix."""
+
+
+@dataclass
+class TrainConfig:
+    """One training run.
+
+    Attributes:
+        maze: registered maze name.
+        curriculum: ``"none"`` (aim straight at the final goal); later issues add others.
+        seed: seed of torch, numpy and the envs.
+        total_steps: environment steps of the run.
+        num_envs: env copies collected together (episodes stay aligned: one batch is one
+            episode of every copy).
+        eval_every: environment steps between evaluations.
+        eval_episodes: deterministic test episodes on the final goal per evaluation.
+        checkpoint_every: environment steps between checkpoints (0: only at the end).
+        logger: ``"csv"`` or ``"tensorboard"`` for the torchrl logger of training scalars.
+        num_threads: torch threads in the training loop.
+        agent: SAC settings.
+        aim: AIM settings.
+    """
+
+    maze: str = "PointUMaze"
+    curriculum: str = "none"
+    seed: int = 0
+    total_steps: int = 40_000
+    num_envs: int = 1
+    eval_every: int = 1000
+    eval_episodes: int = 10
+    checkpoint_every: int = 10_000
+    logger: str = "csv"
+    num_threads: int = 1
+    agent: SACConfig = field(default_factory=SACConfig)
+    aim: AIMConfig = field(default_factory=AIMConfig)
+
+    def validate(self) -> "TrainConfig":
+        """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""
+        try:
+            get_maze(self.maze)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+        positive = {
+            "total_steps": self.total_steps, "num_envs": self.num_envs, "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes, "num_threads": self.num_threads,
+            "agent.batch_size": self.agent.batch_size, "agent.buffer_size": self.agent.buffer_size,
+            "agent.actor_update_every": self.agent.actor_update_every, "aim.batch_size": self.aim.batch_size,
+            "aim.every_frames": self.aim.every_frames, "aim.buffer_size": self.aim.buffer_size,
+        }
+        for key, value in positive.items():
+            if value <= 0:
+                raise ConfigError(f"{key} must be positive, got {value}; set {key}=<a positive number>")
+        for key, value in {"checkpoint_every": self.checkpoint_every, "agent.init_random_frames": self.agent.init_random_frames,
+                           "aim.updates": self.aim.updates}.items():
+            if value < 0:
+                raise ConfigError(f"{key} must be >= 0, got {value}")
+        if not 0.0 <= self.agent.her_ratio <= 1.0:
+            raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.agent.her_ratio}")
+        if self.agent.utd_ratio <= 0:
+            raise ConfigError(f"agent.utd_ratio must be positive, got {self.agent.utd_ratio}")
+        if self.logger not in ("csv", "tensorboard"):
+            raise ConfigError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}")
+        if self.curriculum not in ("none",):
+            raise ConfigError(f"unknown curriculum {self.curriculum!r}; known: 'none'")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        data = dict(data)
+        agent = SACConfig(**_tuples(data.pop("agent", {})))
+        aim = AIMConfig(**_tuples(data.pop("aim", {})))
+        return cls(agent=agent, aim=aim, **data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {text!r}")
+    if isinstance(current, int):
+        return int(float(text)) if "e" in text.lower() else int(text)
+    if isinstance(current, float):
+        return float(text)
+    if isinstance(current, tuple):
+        return tuple(int(v) for v in text.strip("()[] ").split(",") if v.strip())
+    return text
+
+
+def apply_overrides(cfg: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
+    """Applies ``"key=value"`` overrides (``"agent.batch_size=128"``, ``"agent.hidden=512,512,512"``).
+
+    Raises:
+        ConfigError: for a malformed override, an unknown key (suggesting the closest) or a
+            value of the wrong type.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form key=value (for example total_steps=5000)")
+        key, text = item.split("=", 1)
+        *path, leaf = key.strip().split(".")
+        target = cfg
+        for part in path:
+            names = [f.name for f in dataclasses.fields(target)]
+            if part not in names or not dataclasses.is_dataclass(getattr(target, part)):
+                raise ConfigError(_unknown(key, cfg))
+            target = getattr(target, part)
+        names = [f.name for f in dataclasses.fields(target)]
+        if leaf not in names or dataclasses.is_dataclass(getattr(target, leaf)):
+            raise ConfigError(_unknown(key, cfg))
+        try:
+            setattr(target, leaf, _parse_value(text.strip(), getattr(target, leaf)))
+        except ValueError as err:
+            raise ConfigError(f"bad value for {key}: {err}") from None
+    return cfg
+
+
+def _all_keys(obj, prefix="") -> list[str]:
+    keys = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            keys += _all_keys(value, prefix + f.name + ".")
+        else:
+            keys.append(prefix + f.name)
+    return keys
+
+
+def _unknown(key: str, cfg: TrainConfig) -> str:
+    known = _all_keys(cfg)
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    return f"unknown config key {key!r}.{hint} Known keys: {', '.join(known)}"

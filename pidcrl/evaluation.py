@@ -1,0 +1,40 @@
+"""Deterministic test rollouts on the final goal."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+__all__ = ["evaluate", "first_episode_mask"]
+
+
+def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
+    """``[B, T]`` mask of the steps up to and including each row's first ``done``."""
+    done = done.long()
+    return (done.cumsum(-1) - done) == 0
+
+
+@torch.no_grad()
+def evaluate(env: EnvBase, policy, *, max_steps: int) -> dict[str, float]:
+    """Runs one deterministic episode in every copy of ``env`` (built with
+    ``continuing_task=False``, so reaching the goal ends the episode).
+
+    Returns:
+        ``success_rate`` (fraction of copies that reached the goal), ``final_distance``
+        (mean distance to the goal at each episode's end) and ``episode_length``.
+    """
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td: TensorDictBase = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True)
+    nxt = td["next"]
+    mask = first_episode_mask(nxt["done"].squeeze(-1))
+    success = (nxt["is_success"] & mask).any(-1)
+    last = mask.sum(-1) - 1
+    rows = torch.arange(len(last))
+    final = (nxt["achieved_goal"][rows, last] - nxt["desired_goal"][rows, last]).norm(dim=-1)
+    return {
+        "success_rate": success.float().mean().item(),
+        "final_distance": final.mean().item(),
+        "episode_length": (last + 1).float().mean().item(),
+    }

@@ -1,0 +1,298 @@
+"""Maze descriptions: a maze is data, never an if-chain.
+
+A :class:`MazeSpec` holds everything the rest of pidcrl needs to know about a maze: its map
+(gymnasium-robotics convention: row 0 is the top, ``1`` is a wall, anything else is free),
+the cell size, the offset between gymnasium-robotics' cell-centred coordinates and the task's
+own coordinates, the goal-space bounds, the start, the final goal and the horizon. The three
+point mazes of the paper (OUTPACE's tasks) are registered in :data:`MAZES`; any
+gymnasium-robotics ``maze_map`` becomes a spec through :meth:`MazeSpec.from_maze_map`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["MazeSpec", "MAZES", "get_maze", "register_maze", "parse_rows"]
+
+Cell = int | str
+
+
+def parse_rows(rows: str | Sequence[str]) -> tuple[tuple[Cell, ...], ...]:
+    """Parses ``"11111 / 1g001 / ..."`` (or a list of row strings) into a maze map.
+
+    Digits become ints, letters (``r``, ``g``, ``c``) stay strings.
+    """
+    if isinstance(rows, str):
+        rows = [r.strip() for r in rows.split("/")]
+    out = []
+    for row in rows:
+        out.append(tuple(int(c) if c.isdigit() else c for c in row))
+    return tuple(out)
+
+
+def _cell_center(shape, cell_size, offset, row, col) -> np.ndarray:
+    """Centre of cell(s) ``(row, col)`` of a ``shape`` map: gymnasium-robotics' formula + offset."""
+    rows, cols = shape
+    row = np.asarray(row, dtype=np.float64)
+    col = np.asarray(col, dtype=np.float64)
+    x = (col + 0.5) * cell_size - cols * cell_size / 2 + offset[0]
+    y = rows * cell_size / 2 - (row + 0.5) * cell_size + offset[1]
+    return np.stack([x, y], axis=-1)
+
+
+@dataclass(frozen=True)
+class MazeSpec:
+    """A point maze, described as data.
+
+    Attributes:
+        name: short name, for example ``"PointUMaze"``.
+        maze_map: rows of cells, row 0 at the top (largest y); ``1`` is a wall.
+        cell_size: world size of one cell.
+        offset: task coordinates = gymnasium-robotics cell-centred coordinates + offset.
+        goal_low: lower corner ``(x, y)`` of the goal space.
+        goal_high: upper corner ``(x, y)`` of the goal space.
+        start: nominal start position ``(x, y)`` in task coordinates.
+        goal: the final (evaluation) goal ``(x, y)`` in task coordinates.
+        horizon: episode length in steps.
+        start_noise: half-width of the uniform noise on start x, y and heading.
+        agent_radius: radius of the agent's disc (walls are inflated by it).
+        distance_threshold: success when the agent is within this distance of the goal.
+    """
+
+    name: str
+    maze_map: tuple[tuple[Cell, ...], ...]
+    cell_size: float
+    offset: tuple[float, float]
+    goal_low: tuple[float, float]
+    goal_high: tuple[float, float]
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    horizon: int
+    start_noise: float = 0.1
+    agent_radius: float = 0.4
+    distance_threshold: float = 0.5
+    _walls: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        walls = np.array([[c == 1 for c in row] for row in self.maze_map], dtype=bool)
+        if walls.ndim != 2 or walls.size == 0:
+            raise ValueError(f"maze {self.name!r}: maze_map must be a non-empty rectangle of rows")
+        object.__setattr__(self, "_walls", walls)
+        for what, pt in (("start", self.start), ("goal", self.goal)):
+            if not self.is_free(np.asarray(pt, dtype=np.float64)[None])[0]:
+                raise ValueError(f"maze {self.name!r}: {what} {pt} is not in free space; fix the maze map or the {what}")
+        if self.horizon <= 0:
+            raise ValueError(f"maze {self.name!r}: horizon must be positive, got {self.horizon}")
+
+    # ------------------------------------------------------------------ grid
+    @property
+    def walls(self) -> np.ndarray:
+        """Boolean wall grid ``[rows, cols]`` (row 0 at the top)."""
+        return self._walls
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, cols)`` of the map."""
+        return self._walls.shape
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """World extent of the whole map (walls included): ``(xmin, xmax, ymin, ymax)``."""
+        rows, cols = self.shape
+        x0 = -cols * self.cell_size / 2 + self.offset[0]
+        y0 = -rows * self.cell_size / 2 + self.offset[1]
+        return (x0, x0 + cols * self.cell_size, y0, y0 + rows * self.cell_size)
+
+    def cell_center(self, row: np.ndarray | int, col: np.ndarray | int) -> np.ndarray:
+        """Task-coordinate centre of cell(s) ``(row, col)``; shape ``[..., 2]``."""
+        return _cell_center(self.shape, self.cell_size, self.offset, row, col)
+
+    def cell_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Integer ``(row, col)`` of the cells holding ``points`` ``[..., 2]`` (may be off-grid)."""
+        xmin, _, _, ymax = self.extent
+        p = np.asarray(points, dtype=np.float64)
+        col = np.floor((p[..., 0] - xmin) / self.cell_size).astype(np.int64)
+        row = np.floor((ymax - p[..., 1]) / self.cell_size).astype(np.int64)
+        return row, col
+
+    def in_bounds(self, points: np.ndarray) -> np.ndarray:
+        """Whether ``points`` ``[..., 2]`` lie inside the goal-space bounds."""
+        p = np.asarray(points, dtype=np.float64)
+        lo, hi = np.asarray(self.goal_low), np.asarray(self.goal_high)
+        return np.all((p >= lo) & (p <= hi), axis=-1)
+
+    def is_free(self, points: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
+        """Whether ``points`` ``[..., 2]`` are in free space.
+
+        A point is free when it lies in a non-wall cell of the map and, with ``margin > 0``,
+        at least ``margin`` away from every wall block.
+        """
+        p = np.asarray(points, dtype=np.float64)
+        row, col = self.cell_of(p)
+        rows, cols = self.shape
+        on_grid = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        free = on_grid.copy()
+        free[on_grid] = ~self._walls[row[on_grid], col[on_grid]]
+        if margin > 0:
+            centers = self.cell_center(*np.nonzero(self._walls))  # [W, 2]
+            d = np.abs(p[..., None, :] - centers) - self.cell_size / 2  # [..., W, 2]
+            dist = np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+            free &= np.all(dist >= margin, axis=-1)
+        return free
+
+    def wall_segments(self, *, inflate: float | None = None) -> np.ndarray:
+        """Collision segments ``[S, 2, 2]``: wall faces that border a free cell.
+
+        Each face is pushed out by ``inflate`` (default: the agent radius) and extended by the
+        same amount at both ends, so the segments trace the walls inflated by the agent's disc
+        (with square corners).
+        """
+        r = self.agent_radius if inflate is None else inflate
+        h = self.cell_size / 2
+        rows, cols = self.shape
+        segs = []
+        for i, j in zip(*np.nonzero(self._walls)):
+            cx, cy = self.cell_center(i, j)
+            # (d_row, d_col) neighbour -> outward normal in world (x right, y up)
+            for di, dj, nx, ny in ((0, 1, 1, 0), (0, -1, -1, 0), (-1, 0, 0, 1), (1, 0, 0, -1)):
+                ni, nj = i + di, j + dj
+                if not (0 <= ni < rows and 0 <= nj < cols) or self._walls[ni, nj]:
+                    continue
+                fx, fy = cx + nx * (h + r), cy + ny * (h + r)
+                tx, ty = -ny * (h + r), nx * (h + r)  # tangent, half-length h + r
+                segs.append(((fx - tx, fy - ty), (fx + tx, fy + ty)))
+        return np.asarray(segs, dtype=np.float64).reshape(-1, 2, 2)
+
+    # ------------------------------------------------------------ factories
+    @classmethod
+    def from_maze_map(
+        cls,
+        maze_map: Sequence[Sequence[Cell]],
+        *,
+        name: str,
+        cell_size: float = 4.0,
+        horizon: int = 100,
+        start_cell: tuple[int, int] | None = None,
+        goal_cell: tuple[int, int] | None = None,
+        **kwargs,
+    ) -> "MazeSpec":
+        """Builds a spec from any gymnasium-robotics ``maze_map``.
+
+        The start is the ``r`` cell (or ``start_cell``, or the first free cell), the goal the
+        ``g`` cell (or ``goal_cell``, or the last free cell). Task coordinates put the start at
+        the origin, as OUTPACE's tasks do; the goal bounds are the free cells' bounding box.
+
+        Args:
+            maze_map: rows of cells, ``1`` for walls.
+            name: the maze's name.
+            cell_size: world size of a cell.
+            horizon: episode length.
+            start_cell: ``(row, col)`` of the start, overriding ``r``.
+            goal_cell: ``(row, col)`` of the final goal, overriding ``g``.
+            **kwargs: other :class:`MazeSpec` fields (``agent_radius``, ...).
+        """
+        mm = tuple(tuple(c for c in row) for row in maze_map)
+        walls = np.array([[c == 1 for c in row] for row in mm], dtype=bool)
+        free = np.argwhere(~walls)
+        if len(free) == 0:
+            raise ValueError(f"maze {name!r} has no free cell")
+
+        def find(letter, given, default):
+            if given is not None:
+                return tuple(given)
+            hits = [(i, j) for i, row in enumerate(mm) for j, c in enumerate(row) if c == letter]
+            return hits[0] if hits else tuple(default)
+
+        start_rc = find("r", start_cell, free[0])
+        goal_rc = find("g", goal_cell, free[-1])
+        gym_start = _cell_center(walls.shape, cell_size, (0.0, 0.0), *start_rc)
+        offset = (float(-gym_start[0]), float(-gym_start[1]))
+        centers = _cell_center(walls.shape, cell_size, offset, free[:, 0], free[:, 1])
+        low = tuple(float(v) for v in centers.min(0) - cell_size / 2)
+        high = tuple(float(v) for v in centers.max(0) + cell_size / 2)
+        goal = tuple(float(v) for v in _cell_center(walls.shape, cell_size, offset, *goal_rc))
+        return cls(
+            name=name,
+            maze_map=mm,
+            cell_size=cell_size,
+            offset=offset,
+            goal_low=low,
+            goal_high=high,
+            start=(0.0, 0.0),
+            goal=goal,
+            horizon=horizon,
+            **kwargs,
+        )
+
+
+MAZES: dict[str, MazeSpec] = {}
+
+
+def register_maze(spec: MazeSpec, *, overwrite: bool = False) -> MazeSpec:
+    """Adds a maze to :data:`MAZES` (and so to gymnasium, see :mod:`pidcrl.envs`)."""
+    if spec.name in MAZES and not overwrite and MAZES[spec.name] != spec:
+        raise ValueError(f"a different maze named {spec.name!r} is already registered; pass overwrite=True")
+    MAZES[spec.name] = spec
+    return spec
+
+
+def get_maze(name: str | MazeSpec) -> MazeSpec:
+    """Returns the registered maze ``name`` (``"PointUMaze"``, ``"pidcrl/PointUMaze-v0"``, ...).
+
+    Raises:
+        ValueError: for an unknown name, listing the known ones and the closest match.
+    """
+    if isinstance(name, MazeSpec):
+        return name
+    key = name.removeprefix("pidcrl/").removesuffix("-v0")
+    if key in MAZES:
+        return MAZES[key]
+    close = difflib.get_close_matches(key, list(MAZES), n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise ValueError(f"unknown maze {name!r}.{hint} Known mazes: {', '.join(sorted(MAZES))}.")
+
+
+# The three point mazes of the paper (OUTPACE's tasks); see shared reference section 1.
+register_maze(
+    MazeSpec(
+        name="PointUMaze",
+        maze_map=parse_rows("11111 / 1g001 / 11101 / 1r001 / 11111"),
+        cell_size=4.0,
+        offset=(4.0, 4.0),
+        goal_low=(-2.0, -2.0),
+        goal_high=(10.0, 10.0),
+        start=(0.0, 0.0),
+        goal=(0.0, 8.0),
+        horizon=100,
+    )
+)
+register_maze(
+    MazeSpec(
+        name="PointNMaze",
+        maze_map=parse_rows("11111 / 100g1 / 10111 / 10001 / 11101 / 1r001 / 11111"),
+        cell_size=4.0,
+        offset=(4.0, 8.0),
+        goal_low=(-2.0, -2.0),
+        goal_high=(10.0, 18.0),
+        start=(0.0, 0.0),
+        goal=(8.0, 16.0),
+        horizon=100,
+    )
+)
+register_maze(
+    MazeSpec(
+        name="PointSpiralMaze",
+        maze_map=parse_rows("1111111 / 1000001 / 1011101 / 101r001 / 1011111 / 10000g1 / 1111111"),
+        cell_size=4.0,
+        offset=(0.0, 0.0),
+        goal_low=(-10.0, -10.0),
+        goal_high=(10.0, 10.0),
+        start=(0.0, 0.0),
+        goal=(8.0, -8.0),
+        horizon=200,
+    )
+)

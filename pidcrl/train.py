@@ -1,0 +1,148 @@
+"""The training loop: SAC + HER + AIM on a point maze, evaluated on the final goal.
+
+A plain loop in the style of torchrl's sota-implementations: a ``Collector`` gathers one
+episode from every env copy per batch (episodes stay aligned, so the HER buffer receives whole
+episodes), then the learner does ``utd_ratio`` SAC updates per collected step on HER batches
+whose reward is recomputed by the current AIM potential, and trains AIM ``aim.updates`` times
+every ``aim.every_frames`` steps.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+from torchrl.collectors import Collector
+from torchrl.record.loggers import get_logger
+
+from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.checkpoint import save_checkpoint
+from pidcrl.config import ConfigError, TrainConfig
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.evaluation import evaluate
+from pidcrl.mazes import get_maze
+
+__all__ = ["train", "prepare_run_dir", "STORED_KEYS", "EVAL_COLUMNS"]
+
+# What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
+STORED_KEYS = [
+    "observation", "achieved_goal", "desired_goal", "action",
+    ("next", "observation"), ("next", "achieved_goal"), ("next", "desired_goal"), ("next", "reward"),
+    ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
+]
+EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
+
+
+def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
+    """Creates ``run_dir`` and writes ``config.json``.
+
+    Raises:
+        ConfigError: when ``run_dir`` already holds a run (pass ``overwrite=True`` to replace it).
+    """
+    run_dir = Path(run_dir)
+    if (run_dir / "config.json").exists() and not overwrite:
+        raise ConfigError(f"{run_dir} already holds a run; choose another output directory or pass --overwrite")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        for name in ("eval.csv", "checkpoint.pt"):
+            (run_dir / name).unlink(missing_ok=True)
+    cfg.save(run_dir / "config.json")
+    return run_dir
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, progress: bool = True) -> Path:
+    """Trains one agent and writes ``config.json``, ``eval.csv``, torchrl logs and
+    ``checkpoint.pt`` into ``run_dir``. Returns the path of ``eval.csv``."""
+    cfg.validate()
+    run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
+    spec = get_maze(cfg.maze)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.set_num_threads(cfg.num_threads)
+
+    env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
+    eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
+    agent = make_sac_agent(env, spec, cfg.agent)
+    aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
+    replay = make_her_replay_buffer(spec, cfg.agent)
+
+    frames_per_batch = cfg.num_envs * spec.horizon
+    collector = Collector(
+        env,
+        agent.actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=cfg.total_steps,
+        init_random_frames=cfg.agent.init_random_frames,
+        auto_register_policy_transforms=False,
+    )
+    logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
+    eval_path = run_dir / "eval.csv"
+    with eval_path.open("w", newline="") as f:
+        csv.writer(f).writerow(EVAL_COLUMNS)
+
+    collected, next_eval, next_aim = 0, cfg.eval_every, cfg.aim.every_frames
+    next_ckpt = cfg.checkpoint_every or None
+    start = time.perf_counter()
+    bar = tqdm(total=cfg.total_steps, disable=not progress, unit="step", desc=f"{spec.name} seed {cfg.seed}")
+    last_success = float("nan")
+    for data in collector:
+        episodes = data.select(*STORED_KEYS).reshape(-1)  # env-major: whole episodes, in order
+        replay.extend(episodes)
+        aim_buffer.extend(episodes)
+        collected += data.numel()
+        train_success = data["next", "is_success"].any(-1).float().mean().item()
+
+        if collected >= next_aim:
+            next_aim += cfg.aim.every_frames
+            for _ in range(cfg.aim.updates):
+                aim_optim.zero_grad(set_to_none=True)
+                loss = aim_loss(aim_buffer.sample())["loss_aim"]
+                loss.backward()
+                aim_optim.step()
+
+        if collected >= cfg.agent.init_random_frames:
+            for _ in range(int(data.numel() * cfg.agent.utd_ratio)):
+                batch = aim_loss.reward(replay.sample())
+                metrics = agent.update(batch)
+            for key, value in metrics.items():
+                logger.log_scalar(f"train/{key}", value, step=collected)
+            collector.update_policy_weights_()
+
+        while collected >= next_eval:
+            result = evaluate(eval_env, agent.actor, max_steps=spec.horizon)
+            last_success = result["success_rate"]
+            row = {"step": next_eval, **result, "train_success": train_success,
+                   "wall_time_s": round(time.perf_counter() - start, 3)}
+            with eval_path.open("a", newline="") as f:
+                csv.writer(f).writerow([row[c] for c in EVAL_COLUMNS])
+            for key in ("success_rate", "final_distance"):
+                logger.log_scalar(f"eval/{key}", result[key], step=next_eval)
+            next_eval += cfg.eval_every
+
+        if next_ckpt is not None and collected >= next_ckpt:
+            next_ckpt += cfg.checkpoint_every
+            _save(run_dir, cfg, agent, aim_loss, collected)
+        elapsed = time.perf_counter() - start
+        bar.update(data.numel())
+        bar.set_postfix(success=f"{last_success:.2f}", fps=f"{collected / elapsed:.0f}")
+    bar.close()
+    collector.shutdown()
+    _save(run_dir, cfg, agent, aim_loss, collected)
+    (run_dir / "summary.json").write_text(json.dumps(
+        {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3)}, indent=2) + "\n")
+    return eval_path
+
+
+def _save(run_dir: Path, cfg: TrainConfig, agent, aim_loss, step: int) -> None:
+    save_checkpoint(run_dir / "checkpoint.pt", {
+        "format": "pidcrl-agent-1",
+        "config": cfg.to_dict(),
+        "step": step,
+        "sac_loss": agent.loss.state_dict(),
+        "aim_loss": aim_loss.state_dict(),
+    })
