@@ -75,28 +75,30 @@ class SACAgent:
     config: SACConfig
     num_updates: int = field(default=0)
 
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
+    def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """One SAC update on a batch whose ``("next", "reward")`` is already the training reward.
 
         The critic is updated every call, the actor, temperature and target networks every
         ``actor_update_every`` calls (the reference's schedule).
         """
         update_actor = self.num_updates % self.config.actor_update_every == 0
-        losses = self.loss(batch)
-        self.optim_critic.zero_grad(set_to_none=True)
-        if update_actor:
-            self.optim_actor.zero_grad(set_to_none=True)
-            self.optim_alpha.zero_grad(set_to_none=True)
-            (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
-            self.optim_actor.step()
-            self.optim_alpha.step()
-        else:
-            losses["loss_qvalue"].backward()
-        self.optim_critic.step()
-        if update_actor:
-            self.target_updater.step()
         self.num_updates += 1
-        return {k: float(v) for k, v in losses.items() if k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
+        self.optim_critic.zero_grad(set_to_none=True)
+        if not update_actor:
+            # critic-only step: skip the actor and temperature losses altogether
+            loss_q, _ = self.loss.qvalue_v2_loss(batch)
+            loss_q.backward()
+            self.optim_critic.step()
+            return {"loss_qvalue": loss_q.detach()}
+        losses = self.loss(batch)
+        self.optim_actor.zero_grad(set_to_none=True)
+        self.optim_alpha.zero_grad(set_to_none=True)
+        (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
+        self.optim_critic.step()
+        self.optim_actor.step()
+        self.optim_alpha.step()
+        self.target_updater.step()
+        return {k: losses[k].detach() for k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
 
 
 def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:
@@ -139,8 +141,8 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         qvalue=qvalue,
         loss=loss,
         target_updater=target_updater,
-        optim_actor=torch.optim.Adam(actor_params, lr=cfg.lr),
-        optim_critic=torch.optim.Adam(critic_params, lr=cfg.lr),
+        optim_actor=torch.optim.Adam(actor_params, lr=cfg.lr, fused=True),
+        optim_critic=torch.optim.Adam(critic_params, lr=cfg.lr, fused=True),
         optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.lr),
         config=cfg,
     )
@@ -167,12 +169,13 @@ def success_reward(spec: MazeSpec):
     return reward_fn
 
 
-def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None,
-                           batch_size: int | None = None) -> HERReplayBuffer:
+def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None
+                           ) -> HERReplayBuffer:
     """A 1-D ``HERReplayBuffer`` with "future" relabelling from the next achieved goals.
 
-    Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch).
-    ``capacity`` and ``batch_size`` default to the SAC config's.
+    Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch) and
+    sample with an explicit size (``rb.sample(n)``, or :func:`pidcrl.train.sample_batches`).
+    ``capacity`` defaults to the SAC config's buffer size.
     """
     cfg = config or SACConfig()
     return HERReplayBuffer(
@@ -181,7 +184,6 @@ def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, c
         strategy="future",
         achieved_goal_key=("next", "achieved_goal"),
         storage=LazyTensorStorage(capacity or cfg.buffer_size),
-        batch_size=batch_size or cfg.batch_size,
     )
 
 
@@ -195,5 +197,5 @@ def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACCon
     cfg = config or AIMConfig()
     loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
-    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, batch_size=cfg.batch_size)
+    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size)
     return loss, optim, buffer

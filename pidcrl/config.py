@@ -34,7 +34,7 @@ class TrainConfig:
         eval_episodes: deterministic test episodes on the final goal per evaluation.
         checkpoint_every: environment steps between checkpoints (0: only at the end).
         logger: ``"csv"`` or ``"tensorboard"`` for the torchrl logger of training scalars.
-        num_threads: torch threads in the training loop.
+        num_threads: torch threads for the learner's updates (acting always uses one).
         agent: SAC settings.
         aim: AIM settings.
     """
@@ -48,7 +48,7 @@ class TrainConfig:
     eval_episodes: int = 10
     checkpoint_every: int = 10_000
     logger: str = "csv"
-    num_threads: int = 1
+    num_threads: int = 2
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
 

@@ -27,7 +27,7 @@ from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
 
-__all__ = ["train", "prepare_run_dir", "STORED_KEYS", "EVAL_COLUMNS"]
+__all__ = ["train", "prepare_run_dir", "sample_batches", "STORED_KEYS", "EVAL_COLUMNS"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
 STORED_KEYS = [
@@ -36,6 +36,15 @@ STORED_KEYS = [
     ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
 ]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
+
+
+def sample_batches(buffer, n: int, batch_size: int):
+    """``n`` independent batches from one buffer call: one sample of ``n * batch_size``
+    transitions, shuffled (HER relabels the head of a sample) and split."""
+    if n <= 0:
+        return []
+    big = buffer.sample(n * batch_size)
+    return big[torch.randperm(len(big))].split(batch_size)
 
 
 def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
@@ -63,7 +72,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     spec = get_maze(cfg.maze)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    torch.set_num_threads(cfg.num_threads)
+    torch.set_num_threads(1)
 
     env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
     eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
@@ -101,17 +110,17 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
             next_aim += cfg.aim.every_frames
             for _ in range(cfg.aim.updates):
                 aim_optim.zero_grad(set_to_none=True)
-                loss = aim_loss(aim_buffer.sample())["loss_aim"]
+                loss = aim_loss(aim_buffer.sample(cfg.aim.batch_size))["loss_aim"]
                 loss.backward()
                 aim_optim.step()
 
         if collected >= cfg.agent.init_random_frames:
-            for _ in range(int(data.numel() * cfg.agent.utd_ratio)):
-                batch = aim_loss.reward(replay.sample())
-                metrics = agent.update(batch)
+            torch.set_num_threads(cfg.num_threads)
+            for batch in sample_batches(replay, int(data.numel() * cfg.agent.utd_ratio), cfg.agent.batch_size):
+                metrics = agent.update(aim_loss.reward(batch))
             for key, value in metrics.items():
-                logger.log_scalar(f"train/{key}", value, step=collected)
-            collector.update_policy_weights_()
+                logger.log_scalar(f"train/{key}", float(value), step=collected)
+            torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
 
         while collected >= next_eval:
             result = evaluate(eval_env, agent.actor, max_steps=spec.horizon)

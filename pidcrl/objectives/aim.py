@@ -77,6 +77,7 @@ class AIMLoss(LossModule):
     tensor_keys: _AcceptedKeys
     potential_network: TensorDictModule
     potential_network_params: TensorDict
+    target_potential_network_params: TensorDict | None
     out_keys = ["loss_aim", "aim_wasserstein", "aim_penalty"]
 
     def __init__(self, potential_network: TensorDictModule, *, penalty_coef: float = 25.0, margin: float = 0.1,

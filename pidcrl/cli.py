@@ -1,0 +1,104 @@
+"""The ``pidcrl`` command line, and :func:`run_recipe` that recipe files call."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from pidcrl.config import ConfigError, TrainConfig, apply_overrides
+
+__all__ = ["main", "run_recipe", "default_run_dir"]
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    """``runs/<maze>/<curriculum>/seed<seed>``."""
+    return Path("runs") / cfg.maze / cfg.curriculum / f"seed{cfg.seed}"
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=int, help="environment steps (total_steps)")
+    p.add_argument("--seed", type=int, nargs="+", help="one or more seeds, run one after the other")
+    p.add_argument("--out", type=Path, help="run directory (default runs/<maze>/<curriculum>/seed<seed>); "
+                   "with several seeds, seed<k> folders are made inside it")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set agent.batch_size=128 (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in the output directory")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
+    from pidcrl.train import train
+
+    overrides = list(args.overrides)
+    if args.steps is not None:
+        overrides.append(f"total_steps={args.steps}")
+    seeds = args.seed or [base.seed]
+    outputs = []
+    for seed in seeds:
+        cfg = apply_overrides(TrainConfig.from_dict(base.to_dict()), overrides + [f"seed={seed}"]).validate()
+        if args.out is None:
+            run_dir = default_run_dir(cfg)
+        else:
+            run_dir = args.out / f"seed{seed}" if len(seeds) > 1 else args.out
+        outputs.append(train(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
+        print(f"wrote {outputs[-1]}")
+    return outputs
+
+
+def run_recipe(config: TrainConfig, argv: Sequence[str] | None = None, *, description: str | None = None) -> list[Path]:
+    """Runs a recipe's config with command-line overrides (``--steps``, ``--seed``, ``--out``,
+    ``--set key=value``). Returns the paths of the ``eval.csv`` files written."""
+    parser = argparse.ArgumentParser(description=description)
+    _add_train_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        return _run(config, args)
+    except ConfigError as err:
+        parser.exit(2, f"error: {err}\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``pidcrl`` console script."""
+    parser = argparse.ArgumentParser(prog="pidcrl", description="Palette inpainting diffusion curriculum RL")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_train = sub.add_parser("train", help="train SAC + HER + AIM on a maze")
+    p_train.add_argument("--maze", default="PointUMaze", help="registered maze name (see `pidcrl mazes`)")
+    _add_train_args(p_train)
+
+    sub.add_parser("mazes", help="list the registered mazes")
+
+    p_render = sub.add_parser("render", help="save a top-down MuJoCo picture of a maze")
+    p_render.add_argument("maze")
+    p_render.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    p_render.add_argument("--width", type=int, default=256)
+
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "train":
+            _run(TrainConfig(maze=args.maze), args)
+        elif args.command == "mazes":
+            from pidcrl.mazes import MAZES
+
+            for spec in MAZES.values():
+                print(f"{spec.name:18s} goal {spec.goal}  bounds {spec.goal_low}..{spec.goal_high}  horizon {spec.horizon}")
+        elif args.command == "render":
+            from pidcrl.plotting import save_png
+            from pidcrl.envs import PointMazeSim
+
+            sim = PointMazeSim(args.maze)
+            import numpy as np
+
+            sim.reset(np.ones(1, dtype=bool))
+            save_png(args.out, sim.render(0, width=args.width))
+            print(f"wrote {args.out}")
+    except (ConfigError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

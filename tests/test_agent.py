@@ -1,0 +1,116 @@
+import torch
+from tensordict import TensorDict
+
+from pidcrl.agent import SACConfig, make_her_replay_buffer, make_sac_agent
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.mazes import get_maze
+from pidcrl.networks import position_scaler
+from pidcrl.objectives import AIMLoss, make_aim_potential
+from pidcrl.train import STORED_KEYS, sample_batches
+
+
+def _episode(n, goal=(9.0, 9.0)):
+    ag = torch.stack([torch.arange(n + 1, dtype=torch.float32), torch.zeros(n + 1)], -1)
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[-1] = True
+    return TensorDict({
+        "observation": torch.zeros(n, 6), "achieved_goal": ag[:-1], "desired_goal": torch.tensor(goal).expand(n, 2),
+        "action": torch.zeros(n, 2),
+        "next": {"observation": torch.zeros(n, 6), "achieved_goal": ag[1:], "desired_goal": torch.tensor(goal).expand(n, 2),
+                 "reward": torch.zeros(n, 1), "done": done, "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                 "truncated": done.clone(), "is_success": torch.zeros(n, dtype=torch.bool)},
+    }, [n])
+
+
+def test_her_relabels_with_future_achieved_goals():
+    spec = get_maze("PointUMaze")
+    rb = make_her_replay_buffer(spec, SACConfig(her_ratio=1.0, buffer_size=100, batch_size=64))
+    rb.extend(_episode(10))
+    rb.extend(_episode(10, goal=(-1.0, -1.0)).apply(lambda x: x))  # second episode, other goal
+    batch, info = rb.sample(64, return_info=True)
+    idx = torch.as_tensor(info["index"]).flatten()
+    step = idx % 10  # both episodes have achieved x = 1..10 at next states
+    goal_x = batch["desired_goal"][:, 0]
+    assert (goal_x >= step + 1).all() and (goal_x <= 10).all()  # a future next-achieved goal of the same episode
+    assert (batch["desired_goal"][:, 1] == 0).all()
+    torch.testing.assert_close(batch["next", "desired_goal"], batch["desired_goal"])
+    # the reward is recomputed: success exactly where the goal is this transition's next achieved goal
+    expected = (goal_x == step + 1).float().unsqueeze(-1)
+    torch.testing.assert_close(batch["next", "reward"], expected)
+
+
+def test_sample_batches_keep_her_ratio_per_batch():
+    spec = get_maze("PointUMaze")
+    rb = make_her_replay_buffer(spec, SACConfig(her_ratio=0.5, buffer_size=1000, batch_size=50))
+    for _ in range(20):
+        rb.extend(_episode(10))
+    batches = sample_batches(rb, 8, 50)
+    assert len(batches) == 8 and all(len(b) == 50 for b in batches)
+    relabelled = [(b["desired_goal"][:, 0] != 9.0).float().mean().item() for b in batches]
+    assert all(0.2 < r < 0.8 for r in relabelled)  # shuffled: no batch is all-relabelled or all-original
+
+
+def _chain_batch(spec, n=256):
+    x = torch.rand(n) * 7.0
+    s = torch.stack([x, torch.zeros(n)], -1)
+    s_next = s + torch.tensor([1.0, 0.0])
+    return TensorDict({"achieved_goal": s, ("next", "achieved_goal"): s_next,
+                       "desired_goal": torch.tensor([8.0, 0.0]).expand(n, 2)}, [n])
+
+
+def test_aim_potential_increases_towards_goal_on_a_chain():
+    torch.manual_seed(0)
+    spec = get_maze("PointUMaze")
+    loss = AIMLoss(make_aim_potential(spec), penalty_coef=10.0, margin=0.1)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    for _ in range(400):
+        opt.zero_grad()
+        loss(_chain_batch(spec))["loss_aim"].backward()
+        opt.step()
+    xs = torch.arange(0.0, 9.0)
+    f = loss.potential(torch.stack([xs, torch.zeros(9)], -1), torch.tensor([8.0, 0.0]).expand(9, 2)).squeeze(-1)
+    assert (f[1:] > f[:-1]).all(), f
+    # and the reward SAC sees is higher for a transition that lands nearer the goal
+    td = TensorDict({("next", "achieved_goal"): torch.tensor([[1.0, 0.0], [7.0, 0.0]]),
+                     "desired_goal": torch.tensor([[8.0, 0.0]] * 2)}, [2])
+    r = loss.reward(td)["next", "reward"]
+    assert r[1] > r[0] and (r <= 0).all()
+
+
+def test_aim_penalty_engages_only_past_margin():
+    spec = get_maze("PointUMaze")
+    potential = make_aim_potential(spec, hidden=())  # linear potential: f = w . normalised inputs
+    loss = AIMLoss(potential, penalty_coef=1.0, margin=0.1, goal_noise_std=0.0)
+    with torch.no_grad():
+        for p in loss.parameters():
+            p.zero_()
+        next(iter(p for n, p in loss.named_parameters() if n.endswith("weight")))[0, 0] = 1.0
+    scale_x = position_scaler(spec).scale[0]  # f(x) = (x - 4) / 6 on the U maze
+    assert scale_x == 6.0
+
+    def batch(dx):
+        s = torch.zeros(4, 2)
+        return TensorDict({"achieved_goal": s, ("next", "achieved_goal"): s + torch.tensor([dx, 0.0]),
+                           "desired_goal": torch.zeros(4, 2)}, [4])
+
+    assert loss(batch(0.3))["aim_penalty"] == 0  # |df| = 0.05 < margin
+    torch.testing.assert_close(loss(batch(1.2))["aim_penalty"], torch.tensor(0.01))  # (0.2 - 0.1)^2
+
+
+def test_sac_update_runs_and_changes_parameters():
+    torch.manual_seed(0)
+    spec = get_maze("PointUMaze")
+    env = make_env(spec, num_envs=2, seed=0)
+    agent = make_sac_agent(env, spec, SACConfig(hidden=(32, 32), batch_size=32))
+    with torch.no_grad():
+        data = env.rollout(100, agent.actor, break_when_any_done=False)
+    rb = make_her_replay_buffer(spec, agent.config)
+    rb.extend(data.select(*STORED_KEYS).reshape(-1))
+    actor_before = [p.clone() for p in agent.loss.actor_network_params.values(True, True)]
+    q_before = [p.clone() for p in agent.loss.qvalue_network_params.values(True, True)]
+    m0 = agent.update(rb.sample(32))  # actor step (update 0)
+    m1 = agent.update(rb.sample(32))  # critic-only step
+    assert set(m0) == {"loss_qvalue", "loss_actor", "alpha", "entropy"} and set(m1) == {"loss_qvalue"}
+    assert all(torch.isfinite(v) for v in m0.values())
+    assert any((a != b).any() for a, b in zip(actor_before, agent.loss.actor_network_params.values(True, True)))
+    assert any((a != b).any() for a, b in zip(q_before, agent.loss.qvalue_network_params.values(True, True)))

@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+from gymnasium_robotics.envs.maze.maps import LARGE_MAZE, MEDIUM_MAZE
+
+from pidcrl.mazes import MAZES, MazeSpec, get_maze, parse_rows
+
+
+def test_paper_mazes_match_reference():
+    expect = {
+        "PointUMaze": ((0, 8), (-2, -2), (10, 10), 100, (4, 4)),
+        "PointNMaze": ((8, 16), (-2, -2), (10, 18), 100, (4, 8)),
+        "PointSpiralMaze": ((8, -8), (-10, -10), (10, 10), 200, (0, 0)),
+    }
+    for name, (goal, lo, hi, horizon, offset) in expect.items():
+        spec = MAZES[name]
+        assert spec.goal == goal and spec.goal_low == lo and spec.goal_high == hi
+        assert spec.horizon == horizon and spec.offset == offset
+        assert spec.cell_size == 4.0 and spec.start == (0.0, 0.0) and spec.distance_threshold == 0.5
+        # the map's r and g cells sit at the start and goal
+        rc = {c: np.argwhere(np.array([[v == c for v in row] for row in spec.maze_map]))[0] for c in "rg"}
+        np.testing.assert_allclose(spec.cell_center(*rc["r"]), spec.start)
+        np.testing.assert_allclose(spec.cell_center(*rc["g"]), spec.goal)
+
+
+def test_from_maze_map_reproduces_registered_maze():
+    u = MAZES["PointUMaze"]
+    built = MazeSpec.from_maze_map(u.maze_map, name="U")
+    assert built.offset == u.offset and built.goal == u.goal
+    assert built.goal_low == u.goal_low and built.goal_high == u.goal_high
+
+
+@pytest.mark.parametrize("maze_map", [MEDIUM_MAZE, LARGE_MAZE])
+def test_from_gymnasium_robotics_maps(maze_map):
+    spec = MazeSpec.from_maze_map(maze_map, name="gym")
+    assert spec.is_free(np.array([spec.start, spec.goal])).all()
+    assert spec.in_bounds(np.array([spec.start, spec.goal])).all()
+    assert len(spec.wall_segments()) > 0
+
+
+def test_is_free_and_bounds():
+    u = get_maze("PointUMaze")
+    pts = np.array([[0, 0], [4, 4], [8, 4], [0, 8], [-3, 0], [20, 20]], dtype=float)
+    np.testing.assert_array_equal(u.is_free(pts), [True, False, True, True, False, False])
+    np.testing.assert_array_equal(u.in_bounds(pts), [True, True, True, True, False, False])
+    # margin: 1.9 from the wall face at y = 2 is free, 0.1 from it is not with a 0.4 margin
+    assert u.is_free(np.array([[0.0, 0.1]]), margin=0.4)[0]
+    assert not u.is_free(np.array([[0.0, 1.9]]), margin=0.4)[0]
+
+
+def test_wall_segments_trace_inflated_faces():
+    u = get_maze("PointUMaze")
+    segs = u.wall_segments()
+    # every segment is 0.4 outside a wall face: its midpoint is free, 0.4 from walls
+    mid = segs.mean(axis=1)
+    assert u.is_free(mid, margin=0.39).all()
+    assert not u.is_free(mid, margin=0.41).any()
+
+
+def test_unknown_maze_lists_known():
+    with pytest.raises(ValueError, match="Did you mean 'PointUMaze'.*Known mazes: PointNMaze, PointSpiralMaze, PointUMaze"):
+        get_maze("PointUmaze")
+    assert get_maze("pidcrl/PointNMaze-v0") is MAZES["PointNMaze"]
+
+
+def test_spec_rejects_start_in_wall():
+    with pytest.raises(ValueError, match="start .* is not in free space"):
+        MazeSpec(name="bad", maze_map=parse_rows("111 / 101 / 111"), cell_size=4.0, offset=(4.0, 4.0),
+                 goal_low=(-2, -2), goal_high=(2, 2), start=(0, 0), goal=(0, 0), horizon=10)

@@ -1,0 +1,109 @@
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pidcrl.checkpoint import CheckpointError, load_checkpoint
+from pidcrl.cli import main, run_recipe
+from pidcrl.config import ConfigError, TrainConfig, apply_overrides
+from pidcrl.train import EVAL_COLUMNS, train
+
+TINY = ["total_steps=400", "eval_every=200", "eval_episodes=2", "agent.init_random_frames=200",
+        "agent.hidden=32,32", "agent.batch_size=32", "agent.buffer_size=1000", "aim.every_frames=100",
+        "aim.batch_size=64", "aim.buffer_size=500", "checkpoint_every=200", "num_threads=1"]
+
+
+def tiny_config(*extra) -> TrainConfig:
+    return apply_overrides(TrainConfig(), TINY + list(extra))
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_training_run_writes_a_run_directory(tmp_path):
+    eval_csv = train(tiny_config(), tmp_path / "run", progress=False)
+    rows = _rows(eval_csv)
+    assert [r["step"] for r in rows] == ["200", "400"]
+    assert list(rows[0]) == EVAL_COLUMNS
+    assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["agent"]["hidden"] == [32, 32]
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ckpt["step"] == 400 and "sac_loss" in ckpt and "aim_loss" in ckpt
+    assert (tmp_path / "run" / "logs" / "scalars" / "eval" / "success_rate.csv").exists()
+
+
+def test_same_seed_same_curve(tmp_path):
+    a = _rows(train(tiny_config(), tmp_path / "a", progress=False))
+    b = _rows(train(tiny_config(), tmp_path / "b", progress=False))
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]  # noqa: E731
+    assert drop(a) == drop(b)
+
+
+def test_run_dir_is_not_overwritten_by_accident(tmp_path):
+    train(tiny_config(), tmp_path / "run", progress=False)
+    before = (tmp_path / "run" / "eval.csv").read_bytes()
+    with pytest.raises(ConfigError, match="already holds a run.*--overwrite"):
+        train(tiny_config(), tmp_path / "run", progress=False)
+    assert (tmp_path / "run" / "eval.csv").read_bytes() == before
+
+
+def test_overrides_and_errors():
+    cfg = apply_overrides(TrainConfig(), ["agent.hidden=512,512,512", "seed=3", "total_steps=1e4"])
+    assert cfg.agent.hidden == (512, 512, 512) and cfg.seed == 3 and cfg.total_steps == 10_000
+    with pytest.raises(ConfigError, match="Did you mean 'agent.batch_size'"):
+        apply_overrides(TrainConfig(), ["agent.batchsize=3"])
+    with pytest.raises(ConfigError, match="key=value"):
+        apply_overrides(TrainConfig(), ["seed"])
+    with pytest.raises(ConfigError, match="total_steps must be positive"):
+        apply_overrides(TrainConfig(), ["total_steps=-5"]).validate()
+    with pytest.raises(ConfigError, match="unknown maze 'PointXMaze'"):
+        TrainConfig(maze="PointXMaze").validate()
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_truncated_checkpoint_is_reported(tmp_path):
+    path = tmp_path / "ckpt.pt"
+    torch.save({"a": torch.zeros(1000)}, path)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_recipe_runs_with_overrides(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
+    import point_umaze
+
+    assert point_umaze.CONFIG.maze == "PointUMaze"
+    argv = ["--steps", "400", "--seed", "1", "--out", str(tmp_path / "r"), "--no-progress"]
+    for item in TINY[1:]:
+        argv += ["--set", item]
+    (eval_csv,) = run_recipe(point_umaze.CONFIG, argv)
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["seed"] == 1
+    assert len(_rows(eval_csv)) == 2
+
+
+def test_cli_reports_bad_input(capsys):
+    assert main(["train", "--maze", "PointUmaze", "--steps", "10"]) == 2
+    assert "Did you mean 'PointUMaze'" in capsys.readouterr().err
+    assert main(["mazes"]) == 0
+    assert "PointSpiralMaze" in capsys.readouterr().out
+
+
+def test_cli_render(tmp_path):
+    out = tmp_path / "u.png"
+    assert main(["render", "PointUMaze", "--out", str(out), "--width", "64"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_console_script_is_installed():
+    res = subprocess.run([sys.executable, "-m", "pidcrl.cli", "mazes"], capture_output=True, text=True, check=True)
+    assert "PointUMaze" in res.stdout
