@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import HERReplayBuffer, LazyTensorStorage
+from torchrl.data.replay_buffers.her import _resolve_cursor
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
@@ -169,6 +170,18 @@ def success_reward(spec: MazeSpec):
     return reward_fn
 
 
+class _HERReplayBuffer(HERReplayBuffer):
+    """torchrl 0.15's ``HERReplayBuffer`` with its episode cache keyed on an int cursor.
+
+    Once the storage wraps, its last cursor is a tensor, and the stock buffer's cache-key
+    comparison raises "Boolean value of Tensor with more than one value is ambiguous".
+    """
+
+    def _storage_cache_key(self, storage):
+        n, cursor, full = super()._storage_cache_key(storage)
+        return n, _resolve_cursor(cursor), full
+
+
 def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None
                            ) -> HERReplayBuffer:
     """A 1-D ``HERReplayBuffer`` with "future" relabelling from the next achieved goals.
@@ -178,7 +191,7 @@ def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, c
     ``capacity`` defaults to the SAC config's buffer size.
     """
     cfg = config or SACConfig()
-    return HERReplayBuffer(
+    return _HERReplayBuffer(
         success_reward(spec),
         her_ratio=cfg.her_ratio,
         strategy="future",

@@ -26,6 +26,7 @@ from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
+from pidcrl.report import plot_success_curves
 
 __all__ = ["train", "prepare_run_dir", "sample_batches", "STORED_KEYS", "EVAL_COLUMNS"]
 
@@ -65,8 +66,8 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, progress: bool = True) -> Path:
-    """Trains one agent and writes ``config.json``, ``eval.csv``, torchrl logs and
-    ``checkpoint.pt`` into ``run_dir``. Returns the path of ``eval.csv``."""
+    """Trains one agent and writes ``config.json``, ``eval.csv``, ``success.png``, torchrl logs
+    and ``checkpoint.pt`` into ``run_dir``. Returns the path of ``eval.csv``."""
     cfg.validate()
     run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
     spec = get_maze(cfg.maze)
@@ -144,6 +145,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     _save(run_dir, cfg, agent, aim_loss, collected)
     (run_dir / "summary.json").write_text(json.dumps(
         {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3)}, indent=2) + "\n")
+    plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
+                        title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
     return eval_path
 
 

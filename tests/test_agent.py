@@ -39,6 +39,15 @@ def test_her_relabels_with_future_achieved_goals():
     torch.testing.assert_close(batch["next", "reward"], expected)
 
 
+def test_her_buffer_keeps_sampling_after_wrapping_around():
+    spec = get_maze("PointUMaze")
+    rb = make_her_replay_buffer(spec, SACConfig(her_ratio=1.0, buffer_size=25))
+    for k in range(5):
+        rb.extend(_episode(10))
+        batch = rb.sample(16)
+        assert len(rb) == min(10 * (k + 1), 25) and batch["desired_goal"].shape == (16, 2)
+
+
 def test_sample_batches_keep_her_ratio_per_batch():
     spec = get_maze("PointUMaze")
     rb = make_her_replay_buffer(spec, SACConfig(her_ratio=0.5, buffer_size=1000, batch_size=50))

@@ -37,6 +37,7 @@ def test_tiny_training_run_writes_a_run_directory(tmp_path):
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["step"] == 400 and "sac_loss" in ckpt and "aim_loss" in ckpt
     assert (tmp_path / "run" / "logs" / "scalars" / "eval" / "success_rate.csv").exists()
+    assert (tmp_path / "run" / "success.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_same_seed_same_curve(tmp_path):

@@ -1,0 +1,29 @@
+# Two commands do everything: `make demo` (set up, then run the main job) and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.pidcrl-installed
+export MUJOCO_GL ?= egl
+
+.PHONY: setup demo test bench clean
+
+# The CPU build of torch is installed first and pinned, so that nothing pulls a CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(BIN)/python recipes/point_umaze.py --steps 5000 --out runs/demo/PointUMaze-none --overwrite
+
+test: setup
+	$(BIN)/python -m pytest tests
+
+bench: setup
+	$(BIN)/python benchmarks/throughput.py
+
+clean:
+	rm -rf $(VENV) runs

@@ -1,0 +1,162 @@
+"""Throughput of the maze envs and of the SAC + HER + AIM learner.
+
+Prints, in one run:
+  * env steps/s: pidcrl's maze (raw gymnasium, native vector env, TorchRL stack with a policy)
+    beside gymnasium-robotics' PointMaze_UMaze-v3 (raw and through the same TorchRL stack);
+  * SAC updates/s at the default sizes: the plain torchrl pattern (one buffer sample and the
+    full SACLoss every update, per-tensor Adam) and pidcrl's path (one buffer call for many
+    batches, critic-only steps between actor steps, fused Adam), with 1 and 2 threads.
+
+Run: ``python benchmarks/throughput.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import pidcrl  # noqa: F401
+from pidcrl.agent import SACConfig, make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.envs import PointMazeVectorEnv
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.mazes import get_maze
+from pidcrl.train import STORED_KEYS, sample_batches
+
+
+def timed(fn, n):
+    fn(max(1, n // 10))  # warm-up
+    t = time.perf_counter()
+    fn(n)
+    return n / (time.perf_counter() - t)
+
+
+def raw_gym_steps(env_id, n, **kw):
+    env = gym.make(env_id, **kw)
+    env.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-1, 1, (n, 2)).astype(np.float32)
+
+    def run(m):
+        for i in range(m):
+            _, _, term, trunc, _ = env.step(acts[i % n])
+            if term or trunc:
+                env.reset()
+    return timed(run, n)
+
+
+def vector_steps(num_envs, n):
+    env = PointMazeVectorEnv("PointUMaze", num_envs=num_envs)
+    env.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-1, 1, (64, num_envs, 2))
+
+    def run(m):
+        for i in range(m):
+            _, _, _, trunc, _ = env.step(acts[i % 64])
+            if trunc.any():
+                env.reset(options={"reset_mask": trunc})
+    return timed(run, n // num_envs) * num_envs
+
+
+def torchrl_steps(env, n, policy=None):
+    steps = max(1, n // env.batch_size.numel())
+
+    def run(m):
+        with torch.no_grad():
+            env.rollout(m, policy, break_when_any_done=False)
+    return timed(run, steps) * env.batch_size.numel()
+
+
+def gymnasium_robotics_torchrl_env():
+    from torchrl.envs import Compose, DoubleToFloat, GymEnv, InitTracker, RewardSum, StepCounter, TransformedEnv
+
+    return TransformedEnv(GymEnv("PointMaze_UMaze-v3"), Compose(DoubleToFloat(), StepCounter(), RewardSum(), InitTracker()))
+
+
+def learner(cfg: SACConfig, spec):
+    torch.manual_seed(0)
+    env = make_env(spec, num_envs=10, seed=0)
+    agent = make_sac_agent(env, spec, cfg)
+    with torch.no_grad():
+        data = env.rollout(spec.horizon, agent.actor, break_when_any_done=False)
+    rb = make_her_replay_buffer(spec, cfg)
+    rb.extend(data.select(*STORED_KEYS).reshape(-1))
+    aim, _, _ = make_aim(spec)
+    return agent, rb, aim
+
+
+def plain_updates(cfg, spec, n):
+    """torchrl's documented pattern: sample, full loss, one backward, three optimiser steps."""
+    agent, rb, aim = learner(cfg, spec)
+    loss = agent.loss
+    optims = [torch.optim.Adam(list(p.flatten_keys().values()), lr=cfg.lr)
+              for p in (loss.actor_network_params, loss.qvalue_network_params)]
+    optims.append(torch.optim.Adam([loss.log_alpha], lr=cfg.lr))
+
+    def run(m):
+        for _ in range(m):
+            batch = aim.reward(rb.sample(cfg.batch_size))
+            td = loss(batch)
+            for o in optims:
+                o.zero_grad()
+            (td["loss_qvalue"] + td["loss_actor"] + td["loss_alpha"]).backward()
+            for o in optims:
+                o.step()
+            agent.target_updater.step()
+    return timed(run, n)
+
+
+def fast_updates(cfg, spec, n):
+    agent, rb, aim = learner(cfg, spec)
+
+    def run(m):
+        for batch in sample_batches(rb, m, cfg.batch_size):
+            agent.update(aim.reward(batch))
+    return timed(run, n)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
+    args = parser.parse_args()
+    q = 10 if args.quick else 1
+    torch.set_num_threads(1)
+    spec = get_maze("PointUMaze")
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+
+    print("== env steps/s (1 torch thread, random actions unless noted) ==")
+    base = raw_gym_steps("PointMaze_UMaze-v3", 20_000 // q)
+    rows = [
+        ("gymnasium-robotics PointMaze_UMaze-v3, raw gymnasium", base),
+        ("pidcrl PointUMaze, raw gymnasium (single env)", raw_gym_steps("pidcrl/PointUMaze-v0", 20_000 // q)),
+        ("pidcrl PointUMaze, native vector env x16", vector_steps(16, 200_000 // q)),
+        ("gymnasium-robotics PointMaze_UMaze-v3, TorchRL stack", torchrl_steps(gymnasium_robotics_torchrl_env(), 5_000 // q)),
+        ("pidcrl PointUMaze, TorchRL stack x1", torchrl_steps(make_env(spec, num_envs=1, seed=0), 5_000 // q)),
+    ]
+    env16 = make_env(spec, num_envs=16, seed=0)
+    actor = make_sac_agent(env16, spec).actor
+    rows.append(("pidcrl PointUMaze, TorchRL stack x16 + 256x2 SAC actor", torchrl_steps(env16, 100_000 // q, actor)))
+    env1 = make_env(spec, num_envs=1, seed=0)
+    rows.append(("pidcrl PointUMaze, TorchRL stack x1 + 256x2 SAC actor",
+                 torchrl_steps(env1, 5_000 // q, make_sac_agent(env1, spec).actor)))
+    for name, value in rows:
+        print(f"  {name:58s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
+
+    print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch) ==")
+    n = 600 // q
+    for label, cfg in (("default 2x256, batch 256", SACConfig()),
+                       ("paper 3x512, batch 512", SACConfig(hidden=(512, 512, 512), batch_size=512))):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            plain = plain_updates(cfg, spec, n)
+            fast = fast_updates(cfg, spec, n)
+            print(f"  {label:26s} threads {threads}: plain {plain:6.1f}/s   pidcrl {fast:6.1f}/s   ({fast / plain:4.2f}x)")
+    torch.set_num_threads(1)
+
+
+if __name__ == "__main__":
+    main()
