@@ -10,9 +10,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from pidcrl.agent import AIMConfig, SACConfig
+from pidcrl.curricula import OutpaceConfig
 from pidcrl.mazes import get_maze
 
-__all__ = ["TrainConfig", "apply_overrides", "ConfigError"]
+__all__ = ["TrainConfig", "apply_overrides", "ConfigError", "CURRICULA"]
+
+CURRICULA = ("none", "outpace")
 
 
 class ConfigError(ValueError):
@@ -25,7 +28,7 @@ class TrainConfig:
 
     Attributes:
         maze: registered maze name.
-        curriculum: ``"none"`` (aim straight at the final goal); later issues add others.
+        curriculum: ``"none"`` (aim straight at the final goal) or ``"outpace"``.
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one
@@ -35,8 +38,10 @@ class TrainConfig:
         checkpoint_every: environment steps between checkpoints (0: only at the end).
         logger: ``"csv"`` or ``"tensorboard"`` for the torchrl logger of training scalars.
         num_threads: torch threads for the learner's updates (acting always uses one).
+        record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         agent: SAC settings.
         aim: AIM settings.
+        outpace: OUTPACE settings (used when ``curriculum="outpace"``).
     """
 
     maze: str = "PointUMaze"
@@ -49,8 +54,10 @@ class TrainConfig:
     checkpoint_every: int = 10_000
     logger: str = "csv"
     num_threads: int = 2
+    record: bool = False
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
+    outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""
@@ -78,8 +85,15 @@ class TrainConfig:
             raise ConfigError(f"agent.utd_ratio must be positive, got {self.agent.utd_ratio}")
         if self.logger not in ("csv", "tensorboard"):
             raise ConfigError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}")
-        if self.curriculum not in ("none",):
-            raise ConfigError(f"unknown curriculum {self.curriculum!r}; known: 'none'")
+        if self.curriculum not in CURRICULA:
+            close = difflib.get_close_matches(self.curriculum, CURRICULA, n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown curriculum {self.curriculum!r}.{hint} Known: {', '.join(CURRICULA)}")
+        if self.outpace.classifier not in ("kernel", "meta_nml"):
+            raise ConfigError(f"outpace.classifier must be 'kernel' or 'meta_nml', got {self.outpace.classifier!r}")
+        for key in ("pool_size", "stride", "refresh_every", "top_k"):
+            if getattr(self.outpace, key) <= 0:
+                raise ConfigError(f"outpace.{key} must be positive, got {getattr(self.outpace, key)}")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -93,7 +107,8 @@ class TrainConfig:
         data = dict(data)
         agent = SACConfig(**_tuples(data.pop("agent", {})))
         aim = AIMConfig(**_tuples(data.pop("aim", {})))
-        return cls(agent=agent, aim=aim, **data)
+        outpace = OutpaceConfig(**_tuples(data.pop("outpace", {})))
+        return cls(agent=agent, aim=aim, outpace=outpace, **data)
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -23,10 +24,13 @@ from torchrl.record.loggers import get_logger
 from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
 from pidcrl.checkpoint import save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
+from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
+from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
 from pidcrl.report import plot_success_curves
+from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["train", "prepare_run_dir", "sample_batches", "STORED_KEYS", "EVAL_COLUMNS"]
 
@@ -36,6 +40,7 @@ STORED_KEYS = [
     ("next", "observation"), ("next", "achieved_goal"), ("next", "desired_goal"), ("next", "reward"),
     ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
 ]
+CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
 
@@ -59,8 +64,9 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
         raise ConfigError(f"{run_dir} already holds a run; choose another output directory or pass --overwrite")
     run_dir.mkdir(parents=True, exist_ok=True)
     if overwrite:
-        for name in ("eval.csv", "checkpoint.pt"):
+        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "summary.json", "success.png"):
             (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "dataset", ignore_errors=True)
     cfg.save(run_dir / "config.json")
     return run_dir
 
@@ -80,7 +86,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     agent = make_sac_agent(env, spec, cfg.agent)
     aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
     replay = make_her_replay_buffer(spec, cfg.agent)
+    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace)
+    networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
+    goal_transform = CurriculumGoal(spec)
+    goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
+    env.append_transform(goal_transform)
+    recorder = (TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
+                if cfg.record else None)
 
+    # One batch = one episode of every copy, and every batch starts with a reset, so the goals
+    # the curriculum picks after a batch are the goals of the next one.
     frames_per_batch = cfg.num_envs * spec.horizon
     collector = Collector(
         env,
@@ -88,12 +103,17 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         frames_per_batch=frames_per_batch,
         total_frames=cfg.total_steps,
         init_random_frames=cfg.agent.init_random_frames,
+        reset_at_each_iter=True,
         auto_register_policy_transforms=False,
     )
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
     eval_path = run_dir / "eval.csv"
     with eval_path.open("w", newline="") as f:
         csv.writer(f).writerow(EVAL_COLUMNS)
+    goals_path = run_dir / "curriculum.csv"
+    with goals_path.open("w", newline="") as f:
+        csv.writer(f).writerow(CURRICULUM_COLUMNS)
+    curriculum_time = 0.0
 
     collected, next_eval, next_aim = 0, cfg.eval_every, cfg.aim.every_frames
     next_ckpt = cfg.checkpoint_every or None
@@ -106,6 +126,18 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         aim_buffer.extend(episodes)
         collected += data.numel()
         train_success = data["next", "is_success"].any(-1).float().mean().item()
+
+        t0 = time.perf_counter()
+        goals = data["desired_goal"][:, 0]
+        next_goals = curriculum.next_goals(data, networks)
+        goal_transform.set_goals(next_goals)
+        curriculum_time += time.perf_counter() - t0
+        episode_success = data["next", "is_success"].any(-1)
+        with goals_path.open("a", newline="") as f:
+            csv.writer(f).writerows([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
+                                    for i, (g, ok) in enumerate(zip(goals, episode_success)))
+        if recorder is not None:
+            recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
 
         if collected >= next_aim:
             next_aim += cfg.aim.every_frames
@@ -136,25 +168,29 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
 
         if next_ckpt is not None and collected >= next_ckpt:
             next_ckpt += cfg.checkpoint_every
-            _save(run_dir, cfg, agent, aim_loss, collected)
+            _save(run_dir, cfg, agent, aim_loss, curriculum, collected)
         elapsed = time.perf_counter() - start
         bar.update(data.numel())
         bar.set_postfix(success=f"{last_success:.2f}", fps=f"{collected / elapsed:.0f}")
     bar.close()
     collector.shutdown()
-    _save(run_dir, cfg, agent, aim_loss, collected)
+    if recorder is not None:
+        recorder.close()
+    _save(run_dir, cfg, agent, aim_loss, curriculum, collected)
     (run_dir / "summary.json").write_text(json.dumps(
-        {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3)}, indent=2) + "\n")
+        {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3),
+         "curriculum_time_s": round(curriculum_time, 3)}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
     return eval_path
 
 
-def _save(run_dir: Path, cfg: TrainConfig, agent, aim_loss, step: int) -> None:
+def _save(run_dir: Path, cfg: TrainConfig, agent, aim_loss, curriculum, step: int) -> None:
     save_checkpoint(run_dir / "checkpoint.pt", {
         "format": "pidcrl-agent-1",
         "config": cfg.to_dict(),
         "step": step,
         "sac_loss": agent.loss.state_dict(),
         "aim_loss": aim_loss.state_dict(),
+        "curriculum": curriculum.state_dict(),
     })

@@ -1,0 +1,79 @@
+"""The curriculum interface: see each finished episode, return the next episode's goal."""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from pidcrl.mazes import MazeSpec
+
+__all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "episode_positions"]
+
+
+@dataclass
+class AgentNetworks:
+    """What a curriculum may read of the learner: the SAC loss (actor, twin Q and their
+    parameters) and the AIM loss (the potential)."""
+
+    sac_loss: Any
+    aim_loss: Any
+
+
+def episode_positions(episodes: TensorDictBase) -> torch.Tensor:
+    """Achieved positions ``[B, T + 1, 2]`` of a batch of whole episodes ``[B, T]``:
+    the start state followed by every next state."""
+    first = episodes.get("achieved_goal")[..., :1, :]
+    return torch.cat([first, episodes.get(("next", "achieved_goal"))], dim=-2)
+
+
+class Curriculum(abc.ABC):
+    """A goal curriculum. A training loop calls :meth:`initial_goals` once, then
+    :meth:`next_goals` after every batch of finished episodes.
+
+    Args:
+        spec: the maze.
+        seed: seed of the curriculum's own random generator.
+    """
+
+    name: str = "curriculum"
+
+    def __init__(self, spec: MazeSpec, *, seed: int = 0):
+        self.spec = spec
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @property
+    def final_goal(self) -> torch.Tensor:
+        return torch.tensor(self.spec.goal, dtype=torch.float32)
+
+    def initial_goals(self, num_envs: int) -> torch.Tensor:
+        """Goals ``[num_envs, 2]`` of the first episodes: the final goal (Algorithm 1, line 3)."""
+        return self.final_goal.expand(num_envs, 2).clone()
+
+    @abc.abstractmethod
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+        """Goals ``[B, 2]`` for the next episodes, given the finished episodes ``[B, T]``
+        (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...)."""
+
+    def clip_to_bounds(self, goals: torch.Tensor) -> torch.Tensor:
+        lo = torch.tensor(self.spec.goal_low, dtype=goals.dtype)
+        hi = torch.tensor(self.spec.goal_high, dtype=goals.dtype)
+        return torch.maximum(torch.minimum(goals, hi), lo)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+class NoCurriculum(Curriculum):
+    """Every episode aims at the final goal."""
+
+    name = "none"
+
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+        return self.initial_goals(episodes.shape[0])
