@@ -160,7 +160,7 @@ class OUTPACE(Curriculum):
         positives = self.final_goal + cfg.positive_noise * torch.randn(len(visited), 2, generator=self.generator)
         prob = self.classifier.fit(positives, visited).prob(flat).clamp_min(1e-6)
         cost = -prob.log()
-        if networks is not None and cfg.distance_weight != 0:
+        if networks is not None and networks.aim_loss is not None and cfg.distance_weight != 0:
             start = positions[:, :1, :].expand_as(cands).reshape(-1, 2)
             with torch.no_grad():
                 dist = -networks.aim_loss.potential(start, flat).squeeze(-1)
