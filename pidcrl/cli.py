@@ -47,14 +47,20 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
     return outputs
 
 
-def run_recipe(config: TrainConfig, argv: Sequence[str] | None = None, *, description: str | None = None) -> list[Path]:
-    """Runs a recipe's config with command-line overrides (``--steps``, ``--seed``, ``--out``,
-    ``--set key=value``). Returns the paths of the ``eval.csv`` files written."""
-    parser = argparse.ArgumentParser(description=description)
+def run_recipe(phases: TrainConfig | dict[str, TrainConfig], argv: Sequence[str] | None = None, *,
+               description: str | None = None) -> list[Path]:
+    """Runs one phase of a recipe with command-line overrides (``--steps``, ``--seed``, ``--out``,
+    ``--set key=value``). ``phases`` maps phase names to configs; the first positional argument
+    picks one (default: the first). Returns the paths of the ``eval.csv`` files written."""
+    if isinstance(phases, TrainConfig):
+        phases = {"train": phases}
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("phase", nargs="?", choices=list(phases), default=next(iter(phases)),
+                        help="which phase to run (default: %(default)s)")
     _add_train_args(parser)
     args = parser.parse_args(argv)
     try:
-        return _run(config, args)
+        return _run(phases[args.phase], args)
     except ConfigError as err:
         parser.exit(2, f"error: {err}\n")
 

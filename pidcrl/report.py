@@ -47,7 +47,8 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
-    ax.legend(loc="upper left", fontsize=8)
+    if ax.lines:
+        ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ import torch
 from pidcrl.checkpoint import CheckpointError, load_checkpoint
 from pidcrl.cli import main, run_recipe
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
+from pidcrl.dataset import load_trajectories
 from pidcrl.train import EVAL_COLUMNS, train
 
 TINY = ["total_steps=400", "eval_every=200", "eval_episodes=2", "agent.init_random_frames=200",
@@ -83,13 +84,24 @@ def test_recipe_runs_with_overrides(tmp_path):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_umaze
 
-    assert point_umaze.CONFIG.maze == "PointUMaze"
-    argv = ["--steps", "400", "--seed", "1", "--out", str(tmp_path / "r"), "--no-progress"]
+    assert point_umaze.TEACHER.maze == "PointUMaze" and point_umaze.TEACHER.curriculum == "outpace"
+    phases = {"teacher": point_umaze.TEACHER, "baseline": point_umaze.BASELINE}
+    argv = ["--steps", "400", "--seed", "1", "--out", str(tmp_path / "r"), "--no-progress",
+            "--set", "outpace.refresh_every=2"]
     for item in TINY[1:]:
         argv += ["--set", item]
-    (eval_csv,) = run_recipe(point_umaze.CONFIG, argv)
-    assert json.loads((tmp_path / "r" / "config.json").read_text())["seed"] == 1
+    (eval_csv,) = run_recipe(phases, argv)  # the default phase: the recording teacher
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert cfg["seed"] == 1 and cfg["curriculum"] == "outpace"
     assert len(_rows(eval_csv)) == 2
+    data = load_trajectories(tmp_path / "r" / "dataset")
+    assert data.batch_size == (4,) and data["positions"].shape == (4, 101, 2)
+    # episode i's "next goal" is the goal episode i + 1 was given
+    torch.testing.assert_close(data["next_goal"][:-1], data["goal"][1:])
+    goals = _rows(tmp_path / "r" / "curriculum.csv")
+    assert [float(g["goal_x"]) for g in goals] == pytest.approx(data["goal"][:, 0].tolist(), abs=1e-4)
+    (eval_csv,) = run_recipe(phases, ["baseline"] + argv[:6] + ["--out", str(tmp_path / "b")])
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["curriculum"] == "none"
 
 
 def test_cli_reports_bad_input(capsys):
