@@ -170,10 +170,17 @@ class PixelGeometry:
 
     def pixel_index(self, xy: Tensor) -> tuple[Tensor, Tensor]:
         """Integer pixel ``(row, col)`` ``[..., 2]`` (int64) holding each point, and whether it
-        lies inside the image ``[...]`` (bool). Indices of outside points are clamped."""
-        idx = torch.floor(self.coord_to_pixel(xy)).to(torch.int64)
+        lies inside the image ``[...]`` (bool).
+
+        The image is the closed rectangle :attr:`extent`: a point on its bottom or right edge
+        (for example a goal exactly on ``goal_low``) belongs to the last row / column. Indices of
+        outside points are clamped (check ``inside``).
+        """
+        px = self.coord_to_pixel(xy)
+        size = torch.tensor([self.height, self.width], device=px.device, dtype=px.dtype)
+        inside = ((px >= 0) & (px <= size)).all(-1)
+        idx = torch.floor(px).to(torch.int64)
         hi = torch.tensor([self.height - 1, self.width - 1], device=idx.device)
-        inside = ((idx >= 0) & (idx <= hi)).all(-1)
         return torch.minimum(idx.clamp_min(0), hi), inside
 
     def pixel_centers(self, *, dtype: torch.dtype = torch.float32, device=None) -> Tensor:

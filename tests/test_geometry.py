@@ -111,3 +111,10 @@ def test_geometry_validates_fields():
         PixelGeometry(height=0, width=8, pixel_size=1.0, x_min=0.0, y_max=0.0)
     with pytest.raises(ValueError):
         PixelGeometry(height=8, width=8, pixel_size=-1.0, x_min=0.0, y_max=0.0)
+
+
+def test_points_on_the_closed_image_edge_are_inside():
+    g = PixelGeometry.from_maze(MAZES["PointUMaze"])
+    idx, inside = g.pixel_index(torch.tensor([[10.0, -2.0], [-2.0, 10.0], [10.001, 0.0]]))
+    assert inside.tolist() == [True, True, False]
+    assert idx[0].tolist() == [g.height - 1, g.width - 1] and idx[1].tolist() == [0, 0]
