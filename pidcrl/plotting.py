@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["save_png"]
+__all__ = ["save_png", "plot_maze", "save_maze_figure"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -19,4 +19,115 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     plt.imsave(path, image)
+    return path
+
+
+def _as_hwc(image) -> np.ndarray:
+    """``[3, H, W]`` tensor/array in ``[-1, 1]`` (pidcrl's image convention) -> ``[H, W, 3]`` in [0, 1];
+    ``[H, W, 3]`` arrays are taken as they are (uint8 or floats in [0, 1])."""
+    import torch
+
+    if isinstance(image, torch.Tensor):
+        image = image.detach().cpu().float().numpy()
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[0] == 3 and a.shape[-1] != 3:
+        return np.clip((np.moveaxis(a, 0, -1) + 1) / 2, 0, 1)
+    if a.dtype == np.uint8:
+        return a.astype(np.float64) / 255
+    return np.clip(a, 0, 1)
+
+
+def plot_maze(
+    ax,
+    spec,
+    *,
+    heatmap=None,
+    geometry=None,
+    mask=None,
+    goals=None,
+    goal_kwargs: dict | None = None,
+    wall_color: str = "0.25",
+    wall_alpha: float = 0.75,
+    mask_color: tuple[float, float, float] = (0.1, 0.4, 1.0),
+    mask_alpha: float = 0.45,
+    title: str | None = None,
+):
+    """Draws a maze in world coordinates: an optional heatmap, an optional mask, walls, goals.
+
+    Args:
+        ax: a matplotlib axes.
+        spec: the :class:`~pidcrl.mazes.MazeSpec`.
+        heatmap: ``[3, H, W]`` image in ``[-1, 1]`` (or ``[H, W, 3]`` uint8 / [0, 1]); placed with
+            ``imshow(..., extent=geometry.extent)``.
+        geometry: the image's :class:`~pidcrl.geometry.PixelGeometry`; default
+            ``PixelGeometry.from_maze(spec)`` at the image's larger side.
+        mask: optional ``[H, W]`` (or ``[1, H, W]``) bool overlay, drawn semi-transparent.
+        goals: optional ``[N, 2]`` (or ``[2]``) world points drawn as markers.
+        goal_kwargs: matplotlib ``scatter`` options of the goal markers.
+        wall_color: colour of the walls.
+        wall_alpha: opacity of the walls (drawn over the heatmap).
+        mask_color: RGB of the mask overlay.
+        mask_alpha: opacity of the mask overlay.
+        title: axes title.
+
+    Returns:
+        The axes.
+    """
+    from matplotlib.colors import ListedColormap
+
+    from pidcrl.geometry import PixelGeometry
+
+    images = [x for x in (heatmap, mask) if x is not None]
+    if images and geometry is None:
+        h, w = np.asarray(_as_hwc(heatmap)).shape[:2] if heatmap is not None else np.asarray(mask).shape[-2:]
+        geometry = PixelGeometry.from_maze(spec, resolution=int(max(h, w)))
+    if heatmap is not None:
+        img = _as_hwc(heatmap)
+        if img.shape[:2] != geometry.shape:
+            raise ValueError(f"heatmap is {img.shape[:2]} but the geometry is {geometry.shape}")
+        ax.imshow(img, extent=geometry.extent, origin="upper", interpolation="nearest", zorder=0)
+    if mask is not None:
+        m = np.asarray(mask.detach().cpu() if hasattr(mask, "detach") else mask).reshape(geometry.shape)
+        rgba = np.zeros((*m.shape, 4))
+        rgba[..., :3] = mask_color
+        rgba[..., 3] = m * mask_alpha
+        ax.imshow(rgba, extent=geometry.extent, origin="upper", interpolation="nearest", zorder=1)
+    walls = spec.walls.astype(float)
+    ax.imshow(
+        np.ma.masked_where(walls == 0, walls),
+        extent=spec.extent,
+        origin="upper",
+        cmap=ListedColormap([wall_color]),
+        alpha=wall_alpha,
+        interpolation="nearest",
+        zorder=2,
+    )
+    if goals is not None:
+        g = np.asarray(goals.detach().cpu() if hasattr(goals, "detach") else goals, dtype=float).reshape(-1, 2)
+        kw = {"marker": "x", "s": 60, "c": "tab:green", "linewidths": 2, "zorder": 3}
+        kw.update(goal_kwargs or {})
+        ax.scatter(g[:, 0], g[:, 1], **kw)
+    xmin, xmax, ymin, ymax = spec.extent
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def save_maze_figure(path: str | Path, spec, *, figsize: tuple[float, float] = (4, 4), dpi: int = 120, **kwargs) -> Path:
+    """One :func:`plot_maze` panel saved to ``path`` (PNG, PDF, ...); ``kwargs`` go to it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=figsize)
+    plot_maze(ax, spec, **kwargs)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
     return path

@@ -298,3 +298,27 @@ def test_mask_errors():
         make_masks(torch.ones(3, 64, 64), GU, generator=torch.Generator(), random_fraction=2.0)
     with pytest.raises(ValueError, match="box_size"):
         make_masks(torch.ones(3, 64, 64), GU, generator=torch.Generator(), box_prob=0.5, box_size=(0.6, 0.2))
+
+
+# ------------------------------------------------------------------------ plotting
+def test_plot_maze_uses_the_geometry_extent(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pidcrl.plotting import plot_maze, save_maze_figure
+
+    spec = MAZES["PointNMaze"]
+    g = PixelGeometry.from_maze(spec)
+    img = trajectory_image(random_walks(spec, 1, 50)[0], g, goal=torch.tensor(spec.goal))
+    fig, ax = plt.subplots()
+    plot_maze(ax, spec, heatmap=img, geometry=g, mask=torch.zeros(1, *g.shape, dtype=torch.bool), goals=[spec.goal])
+    assert tuple(ax.images[0].get_extent()) == pytest.approx(g.extent)
+    assert tuple(ax.images[-1].get_extent()) == pytest.approx(spec.extent)  # walls
+    plt.close(fig)
+    out = save_maze_figure(tmp_path / "n.png", spec, heatmap=img)
+    assert out.exists() and out.stat().st_size > 1000
+    with pytest.raises(ValueError, match="geometry"):
+        plot_maze(plt.subplots()[1], spec, heatmap=img, geometry=PixelGeometry.from_maze(spec, resolution=32))
+    plt.close("all")
