@@ -30,7 +30,8 @@ __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_rep
 class SACConfig:
     """SAC settings. Defaults are the reference's (``shared/reference.md`` section 6), except the
     compact networks (2 x 256 instead of 3 x 512) and batch (256 instead of 512) that fit a
-    2-core CPU (see ``docs/benchmarks.md``)."""
+    2-core CPU (see ``docs/benchmarks.md``). The temperature follows the reference agent's: it
+    starts at 0.3 and moves slowly (``alpha_lr``) inside ``[min_alpha, max_alpha]``."""
 
     hidden: tuple[int, ...] = (256, 256)
     batch_size: int = 256
@@ -38,6 +39,9 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.01
     alpha_init: float = 0.3
+    alpha_lr: float = 1e-5
+    min_alpha: float = 1e-3
+    max_alpha: float = 0.5
     target_entropy: float = -2.0
     log_std_min: float = -10.0
     log_std_max: float = 2.0
@@ -130,6 +134,8 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         num_qvalue_nets=2,
         loss_function="l2",
         alpha_init=cfg.alpha_init,
+        min_alpha=cfg.min_alpha,
+        max_alpha=cfg.max_alpha,
         target_entropy=cfg.target_entropy,
         delay_qvalue=True,
     )
@@ -144,7 +150,7 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         target_updater=target_updater,
         optim_actor=torch.optim.Adam(actor_params, lr=cfg.lr, fused=True),
         optim_critic=torch.optim.Adam(critic_params, lr=cfg.lr, fused=True),
-        optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.lr),
+        optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr),
         config=cfg,
     )
 

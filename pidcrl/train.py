@@ -141,17 +141,20 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
 
         if collected >= next_aim:
             next_aim += cfg.aim.every_frames
-            for _ in range(cfg.aim.updates):
+            aim_batches = [aim_buffer.sample(cfg.aim.batch_size) for _ in range(cfg.aim.updates)]
+            for aim_batch in aim_batches:
                 aim_optim.zero_grad(set_to_none=True)
-                loss = aim_loss(aim_buffer.sample(cfg.aim.batch_size))["loss_aim"]
-                loss.backward()
+                aim_loss(aim_batch)["loss_aim"].backward()
                 aim_optim.step()
+            if aim_batches:
+                aim_loss.update_reward_normalisation(torch.cat(aim_batches))
 
         if collected >= cfg.agent.init_random_frames:
             torch.set_num_threads(cfg.num_threads)
+            metrics = {}
             for batch in sample_batches(replay, int(data.numel() * cfg.agent.utd_ratio), cfg.agent.batch_size):
-                metrics = agent.update(aim_loss.reward(batch))
-            for key, value in metrics.items():
+                metrics.update(agent.update(aim_loss.reward(batch)))
+            for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)
             torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
 

@@ -79,6 +79,15 @@ def test_aim_potential_increases_towards_goal_on_a_chain():
     xs = torch.arange(0.0, 9.0)
     f = loss.potential(torch.stack([xs, torch.zeros(9)], -1), torch.tensor([8.0, 0.0]).expand(9, 2)).squeeze(-1)
     assert (f[1:] > f[:-1]).all(), f
+    # the reward's normalisation comes from the goal and policy states AIM was trained on
+    batch = _chain_batch(spec)
+    loss.goal_noise_std = 0.0  # exact goal samples, to check the statistics
+    loss.update_reward_normalisation(batch)
+    with torch.no_grad():
+        f_train = loss.potential(torch.cat([batch["desired_goal"], batch["achieved_goal"]]),
+                                 torch.cat([batch["desired_goal"]] * 2))
+    torch.testing.assert_close(loss.reward_loc, f_train.max() + 0.1)
+    torch.testing.assert_close(loss.reward_scale, f_train.std() + 0.1)
     # and the reward SAC sees is higher for a transition that lands nearer the goal
     td = TensorDict({("next", "achieved_goal"): torch.tensor([[1.0, 0.0], [7.0, 0.0]]),
                      "desired_goal": torch.tensor([[8.0, 0.0]] * 2)}, [2])

@@ -8,7 +8,10 @@ distribution (paper Eq. 1). With the reference's semantics:
 
 Minimising it lowers ``f`` on visited states, raises it at the goal, and keeps ``f`` close to
 1-Lipschitz along transitions (the penalty). SAC is trained on the normalised potential of the
-next state, ``(f(s', g) - (max f + 0.1)) / (2 (std f + 0.1))`` with batch statistics.
+next state, ``(f(s', g) - (max f + 0.1)) / (2 (std f + 0.1))``, where ``max f`` and ``std f``
+are taken over the potential of the goal and policy states of the batches AIM was last trained
+on (:meth:`AIMLoss.update_reward_normalisation`), as in the reference, and held fixed between
+AIM updates.
 """
 
 from __future__ import annotations
@@ -90,6 +93,8 @@ class AIMLoss(LossModule):
         self.margin = margin
         self.goal_noise_std = goal_noise_std
         self.reward_offset = reward_offset
+        self.register_buffer("reward_loc", torch.zeros(()))
+        self.register_buffer("reward_scale", torch.ones(()))
 
     @property
     def in_keys(self):
@@ -102,6 +107,9 @@ class AIMLoss(LossModule):
         with self.potential_network_params.to_module(net):
             return net.module(achieved_goal, desired_goal)
 
+    def _goal_samples(self, g: torch.Tensor) -> torch.Tensor:
+        return g + self.goal_noise_std * torch.randn_like(g)
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes ``loss_aim`` (and its two parts, detached) on a batch of transitions."""
@@ -109,8 +117,7 @@ class AIMLoss(LossModule):
         s = tensordict.get(k.achieved_goal)
         s_next = tensordict.get(k.next_achieved_goal)
         g = tensordict.get(k.desired_goal)
-        g_target = g + self.goal_noise_std * torch.randn_like(g)
-        f = self.potential(torch.cat([s, s_next, g_target]), torch.cat([g, g, g]))
+        f = self.potential(torch.cat([s, s_next, self._goal_samples(g)]), torch.cat([g, g, g]))
         f_s, f_next, f_goal = f.split(len(s))
         wasserstein = f_next.mean() - f_goal.mean()
         penalty = ((f_s - f_next).abs() - self.margin).clamp_min(0).pow(2).mean()
@@ -120,14 +127,20 @@ class AIMLoss(LossModule):
         )
 
     @torch.no_grad()
-    def reward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes the normalised AIM reward of each transition to ``tensor_keys.reward``.
+    def update_reward_normalisation(self, tensordict: TensorDictBase) -> None:
+        """Sets ``max f`` and ``std f`` of the reward from the potential of the goal samples and
+        the policy states of ``tensordict`` (the transitions AIM was just trained on)."""
+        k = self.tensor_keys
+        s, g = tensordict.get(k.achieved_goal), tensordict.get(k.desired_goal)
+        f = self.potential(torch.cat([self._goal_samples(g), s]), torch.cat([g, g]))
+        self.reward_loc.copy_(f.max() + self.reward_offset)
+        self.reward_scale.copy_(f.std() + self.reward_offset)
 
-        ``r = (f(s', g) - (max f + c)) / (2 (std f + c))`` over the batch, ``c = reward_offset``.
-        """
+    @torch.no_grad()
+    def reward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the normalised AIM reward ``(f(s', g) - loc) / (2 scale)`` of each transition
+        to ``tensor_keys.reward`` (``loc``, ``scale``: see :meth:`update_reward_normalisation`)."""
         k = self.tensor_keys
         f = self.potential(tensordict.get(k.next_achieved_goal), tensordict.get(k.desired_goal))
-        c = self.reward_offset
-        std = f.std() if f.numel() > 1 else torch.zeros((), dtype=f.dtype)
-        tensordict.set(k.reward, (f - (f.max() + c)) / (2 * (std + c)))
+        tensordict.set(k.reward, (f - self.reward_loc) / (2 * self.reward_scale))
         return tensordict
