@@ -38,6 +38,9 @@ class TrainConfig:
         checkpoint_every: environment steps between checkpoints (0: only at the end).
         logger: ``"csv"`` or ``"tensorboard"`` for the torchrl logger of training scalars.
         num_threads: torch threads for the learner's updates (acting always uses one).
+        random_walk: after reaching its goal, a training episode goes on with random-walk goals
+            (achieved position + U(-r, r)^2, OUTPACE's exploration); 0 disables it.
+        random_walk_every: steps between two random-walk goals.
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         agent: SAC settings.
         aim: AIM settings.
@@ -54,6 +57,8 @@ class TrainConfig:
     checkpoint_every: int = 10_000
     logger: str = "csv"
     num_threads: int = 2
+    random_walk: float = 2.5
+    random_walk_every: int = 10
     record: bool = False
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
@@ -79,6 +84,8 @@ class TrainConfig:
                            "aim.updates": self.aim.updates}.items():
             if value < 0:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
+        if self.random_walk < 0 or self.random_walk_every <= 0:
+            raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
         if not 0.0 <= self.agent.her_ratio <= 1.0:
             raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.agent.her_ratio}")
         if self.agent.utd_ratio <= 0:

@@ -88,7 +88,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     replay = make_her_replay_buffer(spec, cfg.agent)
     curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace)
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
-    goal_transform = CurriculumGoal(spec)
+    goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
+                                    seed=cfg.seed)
     goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
     env.append_transform(goal_transform)
     recorder = (TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
@@ -153,6 +154,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
             torch.set_num_threads(cfg.num_threads)
             metrics = {}
             for batch in sample_batches(replay, int(data.numel() * cfg.agent.utd_ratio), cfg.agent.batch_size):
+                # one goal per transition: a random-walk switch must not leak into the bootstrap
+                batch.set_(("next", "desired_goal"), batch["desired_goal"])
                 metrics.update(agent.update(aim_loss.reward(batch)))
             for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)

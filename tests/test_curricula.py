@@ -166,3 +166,22 @@ def test_dataset_schema_errors(tmp_path):
     meta.write_text(meta.read_text().replace('"schema_version": 1', '"schema_version": 99'))
     with pytest.raises(DatasetError, match="schema version 99.*re-record"):
         load_trajectories(tmp_path / "d")
+
+
+def test_random_walk_goals_after_success():
+    env = make_env(U, num_envs=2, seed=0)
+    t = CurriculumGoal(U, random_walk=2.5, random_walk_every=10, seed=0)
+    env.append_transform(t)
+    check_env_specs(env)
+    t.set_goals(torch.tensor([[0.0, 0.0], [8.0, 8.0]]))  # copy 0 starts on its goal
+    still = lambda td: td.set("action", torch.zeros(2, 2))  # noqa: E731
+    td = env.rollout(25, still, break_when_any_done=False)
+    g0 = td["next", "desired_goal"][0]
+    # copy 0 succeeds at step 0, then walks: new goals at steps 0, 10, 20 (constant in between)
+    changes = (g0[1:] != g0[:-1]).any(-1).nonzero().flatten().tolist()
+    assert changes == [9, 19]
+    assert (g0[0] != 0).any() and U.in_bounds(g0.numpy()).all()
+    assert ((g0 - td["next", "achieved_goal"][0]).abs() <= 2.5 + 1e-5).all()
+    torch.testing.assert_close(td["next", "desired_goal"][1], torch.tensor([[8.0, 8.0]] * 25))  # never succeeded
+    td = env.rollout(3, still, break_when_any_done=False)  # a reset ends the walk
+    torch.testing.assert_close(td["desired_goal"][0, 0], torch.tensor([0.0, 0.0]))

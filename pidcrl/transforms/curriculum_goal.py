@@ -20,6 +20,10 @@ class CurriculumGoal(Transform):
     and one episode per copy per batch, so that every batch starts with the goals chosen after
     the previous one.
 
+    With ``random_walk > 0`` (OUTPACE's exploration after success), a copy that has reached its
+    curriculum goal goes on with a random-walk goal: its achieved position + U(-r, r)^2, clipped
+    to the goal bounds and resampled every ``random_walk_every`` steps, until the episode ends.
+
     Args:
         spec: the maze (its final goal is the initial curriculum goal, its distance threshold
             defines success).
@@ -29,15 +33,24 @@ class CurriculumGoal(Transform):
         achieved_goal_key: the achieved-goal key.
         reward_key: the reward key (sparse: 1 on success).
         success_key: the success flag.
+        random_walk: half-width ``r`` of the random-walk goals after success (0: none).
+        random_walk_every: steps between two random-walk goals.
+        seed: seed of the random-walk goals.
     """
 
     def __init__(self, spec: MazeSpec, *, goal_key="desired_goal", achieved_goal_key="achieved_goal",
-                 reward_key="reward", success_key="is_success"):
+                 reward_key="reward", success_key="is_success", random_walk: float = 0.0,
+                 random_walk_every: int = 10, seed: int = 0):
         super().__init__(in_keys=[], out_keys=[])
+        if random_walk < 0 or random_walk_every <= 0:
+            raise ValueError("random_walk must be >= 0 and random_walk_every > 0")
         self.spec = spec
         self.goal_key, self.achieved_goal_key = goal_key, achieved_goal_key
         self.reward_key, self.success_key = reward_key, success_key
+        self.random_walk, self.random_walk_every = float(random_walk), int(random_walk_every)
+        self.generator = torch.Generator().manual_seed(seed)
         self.register_buffer("goals", torch.tensor(spec.goal, dtype=torch.float32))
+        self._walk_steps: torch.Tensor | None = None  # per copy: steps since success, -1 before it
 
     def set_goals(self, goals: torch.Tensor) -> None:
         """Goals ``[2]`` or ``[num_envs, 2]`` for the next episodes."""
@@ -50,20 +63,42 @@ class CurriculumGoal(Transform):
         current = tensordict_reset.get(self.goal_key)
         goals = self._goals_for(current)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
+        mask = torch.ones(current.shape[:-1], dtype=torch.bool, device=current.device)
         if reset is not None:
-            goals = torch.where(reset.reshape(*reset.shape[: current.ndim - 1], 1).expand_as(current), goals, current)
+            mask = reset.reshape(current.shape[:-1])
+            goals = torch.where(mask[..., None], goals, current)
+        if self._walk_steps is None or self._walk_steps.shape != mask.shape:
+            self._walk_steps = torch.full(mask.shape, -1, dtype=torch.long)
+        self._walk_steps[mask.cpu()] = -1
         tensordict_reset.set(self.goal_key, goals)
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         goal = tensordict.get(self.goal_key)
-        next_tensordict.set(self.goal_key, goal.clone())
-        dist = (next_tensordict.get(self.achieved_goal_key) - goal).norm(dim=-1)
+        achieved = next_tensordict.get(self.achieved_goal_key)
+        dist = (achieved - goal).norm(dim=-1)
         success = dist <= self.spec.distance_threshold
         next_tensordict.set(self.success_key, success.reshape(next_tensordict.get(self.success_key).shape))
         reward = next_tensordict.get(self.reward_key)
         next_tensordict.set(self.reward_key, success.to(reward.dtype).reshape(reward.shape))
+        next_tensordict.set(self.goal_key, self._next_goal(goal, achieved, success))
         return next_tensordict
+
+    def _next_goal(self, goal: torch.Tensor, achieved: torch.Tensor, success: torch.Tensor) -> torch.Tensor:
+        """The goal of the next step: the same, or a random-walk goal after success."""
+        if self.random_walk == 0 or self._walk_steps is None:
+            return goal.clone()
+        walking = self._walk_steps >= 0
+        self._walk_steps[walking] += 1
+        self._walk_steps[~walking & success.cpu()] = 0
+        resample = (self._walk_steps >= 0) & (self._walk_steps % self.random_walk_every == 0)
+        if not resample.any():
+            return goal.clone()
+        noise = (torch.rand(achieved.shape, generator=self.generator) * 2 - 1) * self.random_walk
+        lo = torch.tensor(self.spec.goal_low, dtype=goal.dtype)
+        hi = torch.tensor(self.spec.goal_high, dtype=goal.dtype)
+        walk = torch.maximum(torch.minimum(achieved.cpu() + noise, hi), lo).to(goal.device)
+        return torch.where(resample.to(goal.device)[..., None], walk, goal)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
