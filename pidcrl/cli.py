@@ -81,9 +81,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_render.add_argument("--out", type=Path, required=True, help="PNG file to write")
     p_render.add_argument("--width", type=int, default=256)
 
+    p_report = sub.add_parser("report", help="curves and steps-to-success table from run directories")
+    p_report.add_argument("runs", nargs="+", metavar="LABEL=DIR",
+                          help="a label and a run directory, or a folder of seed run directories")
+    p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and success.png")
+    p_report.add_argument("--title", default="")
+
     args = parser.parse_args(argv)
     try:
-        if args.command == "train":
+        if args.command == "report":
+            from pidcrl.report import write_report
+
+            groups = {}
+            for item in args.runs:
+                label, _, directory = item.rpartition("=") if "=" in item else (Path(item).name, "", item)
+                groups[label] = directory
+            print(f"wrote {write_report(groups, args.out, title=args.title)}")
+        elif args.command == "train":
             _run(TrainConfig(maze=args.maze), args)
         elif args.command == "mazes":
             from pidcrl.mazes import MAZES

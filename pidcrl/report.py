@@ -8,16 +8,20 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["read_eval_csv", "plot_success_curves"]
+__all__ = ["read_eval_csv", "read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
+           "steps_to_success", "find_runs", "write_report"]
 
 
-def read_eval_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of an ``eval.csv`` as float arrays."""
+def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a numeric CSV with a header (``eval.csv``, ``curriculum.csv``) as float arrays."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return {}
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+read_eval_csv = read_csv_columns
 
 
 def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "") -> Path:
@@ -55,3 +59,92 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, panels: int = 4,
+                          title: str = "") -> Path:
+    """The curriculum goals of a run on the maze (the paper's Fig. 5): ``panels`` maze panels,
+    one per equal slice of the run's steps, each goal coloured by the step it was set at, the
+    final goal as a star."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pidcrl.plotting import plot_maze
+
+    cols = read_csv_columns(curriculum_csv)
+    steps = cols.get("step", np.zeros(0))
+    goals = np.stack([cols["goal_x"], cols["goal_y"]], -1) if len(steps) else np.zeros((0, 2))
+    edges = np.linspace(0, steps.max() if len(steps) else 1, panels + 1)
+    xmin, xmax, ymin, ymax = spec.extent
+    fig, axes = plt.subplots(1, panels, figsize=(2.6 * panels, 2.6 * (ymax - ymin) / (xmax - xmin) + 0.6), dpi=120,
+                             squeeze=False)
+    norm = matplotlib.colors.Normalize(vmin=0, vmax=max(edges[-1], 1))
+    for k, ax in enumerate(axes[0]):
+        sel = (steps > edges[k]) & (steps <= edges[k + 1]) if k else (steps <= edges[1])
+        plot_maze(ax, spec, goals=goals[sel], goal_kwargs={"c": steps[sel], "cmap": "viridis", "norm": norm,
+                                                           "marker": "o", "s": 10, "linewidths": 0})
+        ax.scatter(*spec.goal, marker="*", s=120, c="tab:red", zorder=4)
+        ax.set_title(f"steps {edges[k]:,.0f}-{edges[k + 1]:,.0f}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | None:
+    """The first evaluation step whose success rate is ``>= level`` (``None`` if never)."""
+    cols = read_csv_columns(eval_csv)
+    if not cols:
+        return None
+    hit = np.nonzero(cols["success_rate"] >= level - 1e-9)[0]
+    return float(cols["step"][hit[0]]) if len(hit) else None
+
+
+def find_runs(directory: str | Path) -> list[Path]:
+    """The ``eval.csv`` files of a run directory or of a folder of run directories (seeds)."""
+    directory = Path(directory)
+    if (directory / "eval.csv").is_file():
+        return [directory / "eval.csv"]
+    return sorted(directory.glob("*/eval.csv"))
+
+
+def _summary(paths: Sequence[Path]) -> dict:
+    hits = [steps_to_success(p) for p in paths]
+    reached = [h for h in hits if h is not None]
+    final = [read_csv_columns(p)["success_rate"][-1] for p in paths if read_csv_columns(p)]
+    wall = [read_csv_columns(p)["wall_time_s"][-1] for p in paths if read_csv_columns(p)]
+    return {"hits": hits, "reached": reached, "final": final, "wall": wall}
+
+
+def write_report(groups: dict[str, str | Path], out: str | Path, *, title: str = "") -> Path:
+    """From run directories alone: ``success.png`` (mean +- std over seeds per group) and
+    ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
+    there, as in the paper's Table I; final success; wall time). Returns ``report.md``'s path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {label: find_runs(d) for label, d in groups.items()}
+    plot_success_curves(runs, out / "success.png", title=title)
+    lines = [f"# {title or 'Report'}", "", "![success](success.png)", "",
+             "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) |",
+             "|---|---|---|---|---|---|"]
+    for label, paths in runs.items():
+        s = _summary(paths)
+        if s["reached"] and len(s["reached"]) == len(paths):
+            steps = f"{np.mean(s['reached']):,.0f} +- {np.std(s['reached']):,.0f}"
+        elif s["reached"]:
+            steps = f"- ({len(s['reached'])} of {len(paths)} seeds reach it)"
+        else:
+            steps = "-"
+        per_seed = ", ".join("-" if h is None else f"{h:,.0f}" for h in s["hits"])
+        final = f"{np.mean(s['final']):.2f}" if s["final"] else "-"
+        wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
+        lines.append(f"| {label} | {len(paths)} | {steps} | {per_seed} | {final} | {wall} |")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return out / "report.md"

@@ -29,7 +29,7 @@ from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
-from pidcrl.report import plot_success_curves
+from pidcrl.report import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["train", "prepare_run_dir", "sample_batches", "STORED_KEYS", "EVAL_COLUMNS"]
@@ -64,7 +64,7 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
         raise ConfigError(f"{run_dir} already holds a run; choose another output directory or pass --overwrite")
     run_dir.mkdir(parents=True, exist_ok=True)
     if overwrite:
-        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "summary.json", "success.png"):
+        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "summary.json", "success.png", "curriculum.png"):
             (run_dir / name).unlink(missing_ok=True)
         shutil.rmtree(run_dir / "dataset", ignore_errors=True)
     cfg.save(run_dir / "config.json")
@@ -72,8 +72,10 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, progress: bool = True) -> Path:
-    """Trains one agent and writes ``config.json``, ``eval.csv``, ``success.png``, torchrl logs
-    and ``checkpoint.pt`` into ``run_dir``. Returns the path of ``eval.csv``."""
+    """Trains one agent and writes into ``run_dir``: ``config.json``, ``eval.csv`` (the success
+    curve), ``curriculum.csv`` (every episode's goal), ``success.png``, ``curriculum.png`` (the
+    goals on the maze), ``summary.json``, torchrl logs, ``checkpoint.pt`` and, with
+    ``cfg.record``, the trajectory dataset ``dataset/``. Returns the path of ``eval.csv``."""
     cfg.validate()
     run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
     spec = get_maze(cfg.maze)
@@ -188,6 +190,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
          "curriculum_time_s": round(curriculum_time, 3)}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
+    plot_curriculum_goals(goals_path, spec, run_dir / "curriculum.png",
+                          title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
     return eval_path
 
 

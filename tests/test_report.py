@@ -1,0 +1,48 @@
+import csv
+
+import numpy as np
+
+from pidcrl.cli import main
+from pidcrl.mazes import get_maze
+from pidcrl.report import find_runs, plot_curriculum_goals, steps_to_success, write_report
+from pidcrl.train import CURRICULUM_COLUMNS, EVAL_COLUMNS
+
+
+def _eval_csv(path, success):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EVAL_COLUMNS)
+        for i, s in enumerate(success):
+            w.writerow([1000 * (i + 1), s, 1.0, 100, 0.0, 10.0 * (i + 1)])
+    return path
+
+
+def test_steps_to_success(tmp_path):
+    assert steps_to_success(_eval_csv(tmp_path / "a.csv", [0, 0.5, 1.0, 0.9, 1.0])) == 3000
+    assert steps_to_success(_eval_csv(tmp_path / "b.csv", [0, 0.5, 0.9])) is None
+    assert steps_to_success(tmp_path / "b.csv", level=0.5) == 2000
+
+
+def test_report_table_and_figure(tmp_path):
+    for seed, curve in enumerate([[0, 1, 1], [0, 0, 1], [0, 0.5, 1]]):
+        _eval_csv(tmp_path / "m1" / f"seed{seed}" / "eval.csv", curve)
+    for seed, curve in enumerate([[0, 0, 1], [0, 0, 0]]):
+        _eval_csv(tmp_path / "m2" / f"seed{seed}" / "eval.csv", curve)
+    assert len(find_runs(tmp_path / "m1")) == 3 and find_runs(tmp_path / "m1" / "seed0") == [tmp_path / "m1" / "seed0" / "eval.csv"]
+    assert main(["report", f"A={tmp_path / 'm1'}", f"B={tmp_path / 'm2'}", "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert f"| A | 3 | {np.mean([2000, 3000, 3000]):,.0f} +- {np.std([2000, 3000, 3000]):,.0f} | 2,000, 3,000, 3,000 |" in md
+    assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - |" in md
+    assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_curriculum_picture(tmp_path):
+    path = tmp_path / "curriculum.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CURRICULUM_COLUMNS)
+        for step in range(100, 2100, 100):
+            w.writerow([step, 0, step / 400, 0.0, 0])
+    out = plot_curriculum_goals(path, get_maze("PointUMaze"), tmp_path / "c.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
