@@ -5,7 +5,8 @@ Prints, in one run:
     beside gymnasium-robotics' PointMaze_UMaze-v3 (raw and through the same TorchRL stack);
   * SAC updates/s at the default sizes: the plain torchrl pattern (one buffer sample and the
     full SACLoss every update, per-tensor Adam) and pidcrl's path (one buffer call for many
-    batches, critic-only steps between actor steps, fused Adam), with 1 and 2 threads.
+    batches, critic-only steps between actor steps, fused Adam, denormals flushed), with 1 and
+    2 threads.
 
 Run: ``python benchmarks/throughput.py [--quick]``.
 """
@@ -109,12 +110,17 @@ def plain_updates(cfg, spec, n):
 
 
 def fast_updates(cfg, spec, n):
+    """pidcrl's path, as the training loop runs it (denormals flushed)."""
     agent, rb, aim = learner(cfg, spec)
 
     def run(m):
         for batch in sample_batches(rb, m, cfg.batch_size):
             agent.update(aim.reward(batch))
-    return timed(run, n)
+    torch.set_flush_denormal(True)
+    try:
+        return timed(run, n)
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def main():

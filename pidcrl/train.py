@@ -82,6 +82,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.set_num_threads(1)
+    # Adam's second moments and small gradients drift into denormal floats, which the CPU
+    # handles in slow microcode: flushing them to zero measured ~8% more updates/s.
+    torch.set_flush_denormal(True)
 
     env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
     eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
