@@ -12,7 +12,6 @@ goal would.
 from __future__ import annotations
 
 import argparse
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -25,30 +24,9 @@ from pidcrl.image import MarkerStatus, draw_goal, draw_heatmap, make_masks, reco
 from pidcrl.mazes import MAZES, MazeSpec
 
 
-def cell_path(spec: MazeSpec) -> np.ndarray:
-    """Cell centres of a shortest 4-connected cell path from the start to the goal."""
-    start = tuple(int(v) for v in spec.cell_of(np.asarray(spec.start)))
-    goal = tuple(int(v) for v in spec.cell_of(np.asarray(spec.goal)))
-    rows, cols = spec.shape
-    prev, queue = {start: None}, deque([start])
-    while queue:
-        cur = queue.popleft()
-        for di, dj in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            nxt = (cur[0] + di, cur[1] + dj)
-            if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not spec.walls[nxt] and nxt not in prev:
-                prev[nxt] = cur
-                queue.append(nxt)
-    path, cur = [], goal
-    while cur is not None:
-        path.append(cur)
-        cur = prev[cur]
-    path = np.array(path[::-1])
-    return spec.cell_center(path[:, 0], path[:, 1])
-
-
 def scripted_walk(spec: MazeSpec, *, rng: np.random.Generator, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions ``[steps + 1, 2]`` of a noisy walk along the cell path, and a goal ahead of it."""
-    waypoints = cell_path(spec)
+    waypoints = spec.cell_path()
     stop = int(rng.integers(1, max(2, len(waypoints) - 2)))
     env = PointMazeVectorEnv(spec, num_envs=1)
     obs, _ = env.reset(seed=int(rng.integers(1 << 31)))

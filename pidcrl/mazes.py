@@ -167,6 +167,31 @@ class MazeSpec:
                 segs.append(((fx - tx, fy - ty), (fx + tx, fy + ty)))
         return np.asarray(segs, dtype=np.float64).reshape(-1, 2, 2)
 
+    def cell_path(self) -> np.ndarray:
+        """Centres ``[K, 2]`` of a shortest 4-connected cell path from the start's cell to the
+        goal's cell (breadth-first search over free cells)."""
+        from collections import deque
+
+        start = tuple(int(v) for v in self.cell_of(np.asarray(self.start)))
+        goal = tuple(int(v) for v in self.cell_of(np.asarray(self.goal)))
+        rows, cols = self.shape
+        prev, queue = {start: None}, deque([start])
+        while queue and goal not in prev:
+            cur = queue.popleft()
+            for di, dj in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                nxt = (cur[0] + di, cur[1] + dj)
+                if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not self._walls[nxt] and nxt not in prev:
+                    prev[nxt] = cur
+                    queue.append(nxt)
+        if goal not in prev:
+            raise ValueError(f"maze {self.name!r}: no free path from the start to the goal")
+        path, cur = [], goal
+        while cur is not None:
+            path.append(cur)
+            cur = prev[cur]
+        path = np.array(path[::-1])
+        return self.cell_center(path[:, 0], path[:, 1])
+
     # ------------------------------------------------------------ factories
     @classmethod
     def from_maze_map(

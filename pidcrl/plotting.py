@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["save_png", "plot_maze", "save_maze_figure"]
+__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -19,6 +19,18 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     plt.imsave(path, image)
+    return path
+
+
+def save_figure(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """Lays out, saves (creating the folder) and closes a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, **savefig_kwargs)
+    plt.close(fig)
     return path
 
 
@@ -123,11 +135,6 @@ def save_maze_figure(path: str | Path, spec, *, figsize: tuple[float, float] = (
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=figsize)
     plot_maze(ax, spec, **kwargs)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=dpi)

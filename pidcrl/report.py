@@ -8,6 +8,8 @@ from typing import Sequence
 
 import numpy as np
 
+from pidcrl.plotting import plot_maze, save_figure
+
 __all__ = ["read_eval_csv", "read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
            "steps_to_success", "find_runs", "write_report"]
 
@@ -53,12 +55,7 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
         ax.set_title(title)
     if ax.lines:
         ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, panels: int = 4,
@@ -70,8 +67,6 @@ def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from pidcrl.plotting import plot_maze
 
     cols = read_csv_columns(curriculum_csv)
     steps = cols.get("step", np.zeros(0))
@@ -90,12 +85,7 @@ def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, 
         ax.tick_params(labelsize=6)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | None:

@@ -15,29 +15,8 @@ def maze(request) -> MazeSpec:
 
 
 def bfs_waypoints(spec: MazeSpec) -> np.ndarray:
-    """Cell centres of a shortest cell path from the start cell to the goal cell."""
-    from collections import deque
-
-    start = tuple(int(v) for v in spec.cell_of(np.asarray(spec.start)))
-    goal = tuple(int(v) for v in spec.cell_of(np.asarray(spec.goal)))
-    rows, cols = spec.shape
-    prev = {start: None}
-    queue = deque([start])
-    while queue:
-        cur = queue.popleft()
-        if cur == goal:
-            break
-        for di, dj in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            nxt = (cur[0] + di, cur[1] + dj)
-            if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not spec.walls[nxt] and nxt not in prev:
-                prev[nxt] = cur
-                queue.append(nxt)
-    path, cur = [], goal
-    while cur is not None:
-        path.append(cur)
-        cur = prev[cur]
-    path.reverse()
-    pts = spec.cell_center(np.array([p[0] for p in path]), np.array([p[1] for p in path]))
+    """Cell centres of a shortest cell path from the start to the goal, ending on the goal."""
+    pts = spec.cell_path()
     pts[-1] = spec.goal
     return pts
 
