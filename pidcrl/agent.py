@@ -54,7 +54,13 @@ class SACConfig:
 
 @dataclass
 class AIMConfig:
-    """AIM settings (reference values)."""
+    """AIM settings (reference values, except ``her_strategy``).
+
+    ``her_strategy`` relabels the goals AIM is trained on. With "future" goals, which always lie
+    ahead on the trajectory, a goal-independent "progress" potential minimises the loss and
+    the reward pulls every goal towards the same region; "random" goals (achieved states of any
+    recent episode) make the potential peak at its goal (measured in ``docs/benchmarks.md``).
+    """
 
     hidden: tuple[int, ...] = (64, 64)
     penalty_coef: float = 25.0
@@ -64,6 +70,7 @@ class AIMConfig:
     every_frames: int = 1000
     batch_size: int = 512
     buffer_size: int = 10_000
+    her_strategy: str = "random"
 
 
 @dataclass
@@ -188,9 +195,9 @@ class _HERReplayBuffer(HERReplayBuffer):
         return n, _resolve_cursor(cursor), full
 
 
-def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None
-                           ) -> HERReplayBuffer:
-    """A 1-D ``HERReplayBuffer`` with "future" relabelling from the next achieved goals.
+def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None,
+                           strategy: str = "future") -> HERReplayBuffer:
+    """A 1-D ``HERReplayBuffer`` relabelling with the next achieved goals ("future" by default).
 
     Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch) and
     sample with an explicit size (``rb.sample(n)``, or :func:`pidcrl.train.sample_batches`).
@@ -200,7 +207,7 @@ def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, c
     return _HERReplayBuffer(
         success_reward(spec),
         her_ratio=cfg.her_ratio,
-        strategy="future",
+        strategy=strategy,
         achieved_goal_key=("next", "achieved_goal"),
         storage=LazyTensorStorage(capacity or cfg.buffer_size),
     )
@@ -210,11 +217,11 @@ def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACCon
              ) -> tuple[AIMLoss, torch.optim.Optimizer, HERReplayBuffer]:
     """The AIM loss (with its potential), its optimiser and a HER buffer of recent transitions.
 
-    AIM is trained on relabelled goals too, so that the reward it gives SAC's relabelled
-    batches comes from goals it has seen.
+    AIM is trained on relabelled goals too (``config.her_strategy``), so that the reward it
+    gives SAC's relabelled batches comes from goals it has seen.
     """
     cfg = config or AIMConfig()
     loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
-    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size)
+    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, strategy=cfg.her_strategy)
     return loss, optim, buffer

@@ -90,6 +90,8 @@ class TrainConfig:
             raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.agent.her_ratio}")
         if self.agent.utd_ratio <= 0:
             raise ConfigError(f"agent.utd_ratio must be positive, got {self.agent.utd_ratio}")
+        if self.aim.her_strategy not in ("future", "final", "episode", "random"):
+            raise ConfigError(f"aim.her_strategy must be future, final, episode or random, got {self.aim.her_strategy!r}")
         if self.logger not in ("csv", "tensorboard"):
             raise ConfigError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}")
         if self.curriculum not in CURRICULA:
