@@ -132,3 +132,37 @@ def test_sac_update_runs_and_changes_parameters():
     assert all(torch.isfinite(v) for v in m0.values())
     assert any((a != b).any() for a, b in zip(actor_before, agent.loss.actor_network_params.values(True, True)))
     assert any((a != b).any() for a, b in zip(q_before, agent.loss.qvalue_network_params.values(True, True)))
+
+
+def _one_way_episodes(n=40, steps=40):
+    """Episodes that all run the same way along the bottom corridor, from x = 0 to x = 8."""
+    x = torch.linspace(0, 8, steps + 1)
+    pos = torch.stack([x, torch.zeros_like(x)], -1).expand(n, steps + 1, 2) + 0.05 * torch.randn(n, steps + 1, 2)
+    done = torch.zeros(n, steps, 1, dtype=torch.bool)
+    done[:, -1] = True
+    goal = torch.tensor([8.0, 0.0]).expand(n, steps, 2)
+    return TensorDict({"achieved_goal": pos[:, :-1], "desired_goal": goal, ("next", "achieved_goal"): pos[:, 1:],
+                       ("next", "desired_goal"): goal, ("next", "done"): done, ("next", "reward"): torch.zeros(n, steps, 1)},
+                      [n, steps]).reshape(-1)
+
+
+def test_aim_on_random_relabels_is_goal_conditioned():
+    """With "future" relabels every goal lies ahead, and the potential learns "further along is
+    better" whatever the goal; random relabels make it peak at the goal."""
+    from pidcrl.agent import AIMConfig, make_aim
+
+    spec = get_maze("PointUMaze")
+    probe = torch.tensor([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0], [6.0, 0.0], [8.0, 0.0]])
+    peaks = {}
+    for strategy in ("random", "future"):
+        torch.manual_seed(0)
+        aim, opt, rb = make_aim(spec, AIMConfig(her_strategy=strategy, lr=1e-3), SACConfig(her_ratio=0.8))
+        rb.extend(_one_way_episodes())
+        for _ in range(300):
+            opt.zero_grad()
+            aim(rb.sample(256))["loss_aim"].backward()
+            opt.step()
+        with torch.no_grad():
+            f = aim.potential(probe, torch.tensor([1.0, 0.0]).expand(5, 2)).squeeze(-1)
+        peaks[strategy] = probe[f.argmax(), 0].item()
+    assert peaks["random"] <= 2.0 and peaks["future"] >= 6.0, peaks
