@@ -113,12 +113,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         auto_register_policy_transforms=False,
     )
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
-    eval_path = run_dir / "eval.csv"
-    with eval_path.open("w", newline="") as f:
-        csv.writer(f).writerow(EVAL_COLUMNS)
-    goals_path = run_dir / "curriculum.csv"
-    with goals_path.open("w", newline="") as f:
-        csv.writer(f).writerow(CURRICULUM_COLUMNS)
+    eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
+    _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
+    _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
     curriculum_time = 0.0
 
     collected, next_eval, next_aim = 0, cfg.eval_every, cfg.aim.every_frames
@@ -131,29 +128,21 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         replay.extend(episodes)
         aim_buffer.extend(episodes)
         collected += data.numel()
-        train_success = data["next", "is_success"].any(-1).float().mean().item()
+        episode_success = data["next", "is_success"].any(-1)
 
         t0 = time.perf_counter()
         goals = data["desired_goal"][:, 0]
         next_goals = curriculum.next_goals(data, networks)
         goal_transform.set_goals(next_goals)
         curriculum_time += time.perf_counter() - t0
-        episode_success = data["next", "is_success"].any(-1)
-        with goals_path.open("a", newline="") as f:
-            csv.writer(f).writerows([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
-                                    for i, (g, ok) in enumerate(zip(goals, episode_success)))
+        _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
+                                 for i, (g, ok) in enumerate(zip(goals, episode_success))))
         if recorder is not None:
             recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
 
         if collected >= next_aim:
             next_aim += cfg.aim.every_frames
-            aim_batches = [aim_buffer.sample(cfg.aim.batch_size) for _ in range(cfg.aim.updates)]
-            for aim_batch in aim_batches:
-                aim_optim.zero_grad(set_to_none=True)
-                aim_loss(aim_batch)["loss_aim"].backward()
-                aim_optim.step()
-            if aim_batches:
-                aim_loss.update_reward_normalisation(torch.cat(aim_batches))
+            _train_aim(aim_loss, aim_optim, aim_buffer, cfg)
 
         if collected >= cfg.agent.init_random_frames:
             torch.set_num_threads(cfg.num_threads)
@@ -169,10 +158,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         while collected >= next_eval:
             result = evaluate(eval_env, agent.actor, max_steps=spec.horizon)
             last_success = result["success_rate"]
-            row = {"step": next_eval, **result, "train_success": train_success,
+            row = {"step": next_eval, **result, "train_success": episode_success.float().mean().item(),
                    "wall_time_s": round(time.perf_counter() - start, 3)}
-            with eval_path.open("a", newline="") as f:
-                csv.writer(f).writerow([row[c] for c in EVAL_COLUMNS])
+            _write_rows(eval_path, [[row[c] for c in EVAL_COLUMNS]])
             for key in ("success_rate", "final_distance"):
                 logger.log_scalar(f"eval/{key}", result[key], step=next_eval)
             next_eval += cfg.eval_every
@@ -196,6 +184,24 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     plot_curriculum_goals(goals_path, spec, run_dir / "curriculum.png",
                           title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
     return eval_path
+
+
+def _write_rows(path: Path, rows, *, mode: str = "a") -> None:
+    """Appends rows to a CSV file (``mode="w"`` starts it), closed after each write so a
+    person can open it while the run goes on."""
+    with path.open(mode, newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig) -> None:
+    """``aim.updates`` steps of the AIM potential, then its reward normalisation from them."""
+    batches = [aim_buffer.sample(cfg.aim.batch_size) for _ in range(cfg.aim.updates)]
+    for batch in batches:
+        aim_optim.zero_grad(set_to_none=True)
+        aim_loss(batch)["loss_aim"].backward()
+        aim_optim.step()
+    if batches:
+        aim_loss.update_reward_normalisation(torch.cat(batches))
 
 
 def _save(run_dir: Path, cfg: TrainConfig, agent, aim_loss, curriculum, step: int) -> None:
