@@ -185,3 +185,12 @@ def test_random_walk_goals_after_success():
     torch.testing.assert_close(td["next", "desired_goal"][1], torch.tensor([[8.0, 8.0]] * 25))  # never succeeded
     td = env.rollout(3, still, break_when_any_done=False)  # a reset ends the walk
     torch.testing.assert_close(td["desired_goal"][0, 0], torch.tensor([0.0, 0.0]))
+
+
+def test_shipped_teacher_dataset_loads():
+    from pathlib import Path
+
+    td = load_trajectories(Path(__file__).parents[1] / "data" / "teacher" / "PointUMaze-outpace-seed0")
+    assert td.batch_size == (400,) and td["meta"]["maze"] == "PointUMaze"
+    assert U.is_free(td["positions"].reshape(-1, 2).numpy(), margin=0.4 - 1e-4).all()
+    torch.testing.assert_close(td["next_goal"][:-1], td["goal"][1:])
