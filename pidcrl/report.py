@@ -26,9 +26,11 @@ def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
 read_eval_csv = read_csv_columns
 
 
-def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "") -> Path:
-    """Plots the success rate against steps, one line per group (mean over its ``eval.csv``
-    files, with a +-std band where a group has several seeds). Seeds are cut to the shortest."""
+def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "",
+                        metric: str = "success_rate") -> Path:
+    """Plots an ``eval.csv`` column (the success rate by default) against steps, one line per
+    group (mean over its ``eval.csv`` files, with a +-std band where a group has several
+    seeds). Seeds are cut to the shortest."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,14 +44,16 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
             continue
         n = min(len(r["step"]) for r in runs)
         steps = runs[0]["step"][:n]
-        succ = np.stack([r["success_rate"][:n] for r in runs])
-        mean, std = succ.mean(0), succ.std(0)
+        values = np.stack([r[metric][:n] for r in runs])
+        mean, std = values.mean(0), values.std(0)
         ax.plot(steps, mean, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
         if len(runs) > 1:
-            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.25)
+            lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
+            ax.fill_between(steps, lo, hi, alpha=0.25)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel(metric.replace("_", " "))
+    if metric == "success_rate":
+        ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
@@ -114,14 +118,15 @@ def _summary(paths: Sequence[Path]) -> dict:
 
 
 def write_report(groups: dict[str, str | Path], out: str | Path, *, title: str = "") -> Path:
-    """From run directories alone: ``success.png`` (mean +- std over seeds per group) and
-    ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
+    """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
+    seeds per group; the distance to the goal at the end of the test episodes) and ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
     there, as in the paper's Table I; final success; wall time). Returns ``report.md``'s path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = {label: find_runs(d) for label, d in groups.items()}
     plot_success_curves(runs, out / "success.png", title=title)
-    lines = [f"# {title or 'Report'}", "", "![success](success.png)", "",
+    plot_success_curves(runs, out / "final_distance.png", title=title, metric="final_distance")
+    lines = [f"# {title or 'Report'}", "", "![success](success.png) ![final distance](final_distance.png)", "",
              "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) |",
              "|---|---|---|---|---|---|"]
     for label, paths in runs.items():

@@ -35,6 +35,7 @@ def test_report_table_and_figure(tmp_path):
     assert f"| A | 3 | {np.mean([2000, 3000, 3000]):,.0f} +- {np.std([2000, 3000, 3000]):,.0f} | 2,000, 3,000, 3,000 |" in md
     assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - |" in md
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "rep" / "final_distance.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_curriculum_picture(tmp_path):
