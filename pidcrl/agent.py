@@ -118,12 +118,12 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
     cfg = config or SACConfig()
     act_dim = env.action_spec.shape[-1]
     obs_s, goal_s = observation_scaler(spec), position_scaler(spec)
-    actor_net = torch.nn.Sequential(
+    actor_net = _ActorNet(
         GoalConditionedMLP(scalers=[obs_s, goal_s], in_features=[6, 2], out_features=2 * act_dim, hidden=cfg.hidden),
         BoundedLogStdNormalParams(log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max),
     )
     actor = ProbabilisticActor(
-        TensorDictModule(_Splat(actor_net), in_keys=["observation", "desired_goal"], out_keys=["loc", "scale"]),
+        TensorDictModule(actor_net, in_keys=["observation", "desired_goal"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=env.full_action_spec_unbatched["action"],
         distribution_class=TanhNormal,
@@ -162,12 +162,12 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
     )
 
 
-class _Splat(torch.nn.Module):
-    """Calls a ``GoalConditionedMLP`` + param head with several inputs."""
+class _ActorNet(torch.nn.Module):
+    """``(observation, goal) -> (loc, scale)``: the MLP, then the bounded log-std head."""
 
-    def __init__(self, seq: torch.nn.Sequential):
+    def __init__(self, mlp: GoalConditionedMLP, head: BoundedLogStdNormalParams):
         super().__init__()
-        self.mlp, self.head = seq[0], seq[1]
+        self.mlp, self.head = mlp, head
 
     def forward(self, *inputs):
         return self.head(self.mlp(*inputs))
