@@ -54,7 +54,11 @@ class SACConfig:
 
 @dataclass
 class AIMConfig:
-    """AIM settings (reference values, except ``her_strategy``).
+    """AIM settings (reference values, except ``her_strategy`` and ``updates``).
+
+    ``updates``: the reference trains AIM 10 times every 1,000 steps; 50 (still about 0.1 s per
+    1,000 steps) let OUTPACE's agent out of the U maze's trap on 4 of 4 seeds where 10 did on
+    none of 3 (``docs/benchmarks.md``).
 
     ``her_strategy`` relabels the goals AIM is trained on. With "future" goals, which always lie
     ahead on the trajectory, a goal-independent "progress" potential minimises the loss and
@@ -66,7 +70,7 @@ class AIMConfig:
     penalty_coef: float = 25.0
     margin: float = 0.1
     lr: float = 1e-4
-    updates: int = 10
+    updates: int = 50
     every_frames: int = 1000
     batch_size: int = 512
     buffer_size: int = 10_000
