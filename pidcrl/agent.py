@@ -56,9 +56,10 @@ class SACConfig:
 class AIMConfig:
     """AIM settings (reference values, except ``her_strategy`` and ``updates``).
 
-    ``updates``: the reference trains AIM 10 times every 1,000 steps; 50 (still about 0.1 s per
-    1,000 steps) let OUTPACE's agent out of the U maze's trap on 4 of 4 seeds where 10 did on
-    none of 3 (``docs/benchmarks.md``).
+    ``updates``: the reference trains AIM 10 times every 1,000 steps. With 50 (still about 0.1 s
+    per 1,000 steps), OUTPACE's greedy policy got out of the U maze's trap on 4 of 4 seeds
+    (ending within 2.2 of the goal on 3), where with 10 it did on none of 3
+    (``docs/benchmarks.md``).
 
     ``her_strategy`` relabels the goals AIM is trained on. With "future" goals, which always lie
     ahead on the trajectory, a goal-independent "progress" potential minimises the loss and
