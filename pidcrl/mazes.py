@@ -125,6 +125,14 @@ class MazeSpec:
         lo, hi = np.asarray(self.goal_low), np.asarray(self.goal_high)
         return np.all((p >= lo) & (p <= hi), axis=-1)
 
+    def clip_to_bounds(self, points):
+        """Clips points ``[..., 2]`` (a numpy array or a torch tensor) into the goal bounds."""
+        if isinstance(points, np.ndarray):
+            return np.clip(points, self.goal_low, self.goal_high)
+        lo = points.new_tensor(self.goal_low)
+        hi = points.new_tensor(self.goal_high)
+        return points.clamp(min=lo, max=hi)
+
     def is_free(self, points: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
         """Whether ``points`` ``[..., 2]`` are in free space.
 

@@ -58,11 +58,6 @@ class Curriculum(abc.ABC):
         """Goals ``[B, 2]`` for the next episodes, given the finished episodes ``[B, T]``
         (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...)."""
 
-    def clip_to_bounds(self, goals: torch.Tensor) -> torch.Tensor:
-        lo = torch.tensor(self.spec.goal_low, dtype=goals.dtype)
-        hi = torch.tensor(self.spec.goal_high, dtype=goals.dtype)
-        return torch.maximum(torch.minimum(goals, hi), lo)
-
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}
 

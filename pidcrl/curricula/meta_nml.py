@@ -62,8 +62,7 @@ class MetaNMLClassifier:
         """``inner_steps`` gradient steps on the support batch plus the weighted query."""
 
         def inner(p):
-            q = nn.functional.binary_cross_entropy_with_logits(self._logit(p, qx[None]), qy[None])
-            return self._loss(p, sx, sy) + self.query_weight * q
+            return self._loss(p, sx, sy) + self.query_weight * self._loss(p, qx[None], qy[None])
 
         for _ in range(self.inner_steps):
             g = grad(inner)(params)
@@ -87,8 +86,7 @@ class MetaNMLClassifier:
 
             def outer(qx1, qy1):
                 adapted = self._adapt(self.params, sx, sy, qx1, qy1)
-                fit_query = nn.functional.binary_cross_entropy_with_logits(self._logit(adapted, qx1[None]), qy1[None])
-                return fit_query + self._loss(adapted, sx, sy)
+                return self._loss(adapted, qx1[None], qy1[None]) + self._loss(adapted, sx, sy)
 
             loss = vmap(outer)(qx, qy).mean()  # second order: grads flow through the adaptation
             self.optim.zero_grad()

@@ -19,7 +19,6 @@ kernel-count ratio that tends to 0.5 away from all data) or
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -190,7 +189,7 @@ class OUTPACE(Curriculum):
             return self.initial_goals(positions.shape[0])
         pick = torch.randint(len(self.goal_set), (positions.shape[0],), generator=self.generator)
         noise = self.config.goal_noise * torch.randn(positions.shape[0], 2, generator=self.generator)
-        return self.clip_to_bounds(self.goal_set[pick] + noise)
+        return self.spec.clip_to_bounds(self.goal_set[pick] + noise)
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "pool": list(self.pool), "goal_set": self.goal_set,

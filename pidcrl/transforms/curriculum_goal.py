@@ -95,9 +95,7 @@ class CurriculumGoal(Transform):
         if not resample.any():
             return goal.clone()
         noise = (torch.rand(achieved.shape, generator=self.generator) * 2 - 1) * self.random_walk
-        lo = torch.tensor(self.spec.goal_low, dtype=goal.dtype)
-        hi = torch.tensor(self.spec.goal_high, dtype=goal.dtype)
-        walk = torch.maximum(torch.minimum(achieved.cpu() + noise, hi), lo).to(goal.device)
+        walk = self.spec.clip_to_bounds(achieved.cpu() + noise).to(goal.device)
         return torch.where(resample.to(goal.device)[..., None], walk, goal)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
