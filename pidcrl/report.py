@@ -10,7 +10,7 @@ import numpy as np
 
 from pidcrl.plotting import plot_maze, save_figure
 
-__all__ = ["read_eval_csv", "read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
+__all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
            "steps_to_success", "find_runs", "write_report"]
 
 
@@ -22,8 +22,6 @@ def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
         return {}
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
-
-read_eval_csv = read_csv_columns
 
 
 def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "",
@@ -38,7 +36,7 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
 
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
     for label, paths in groups.items():
-        runs = [read_eval_csv(p) for p in paths]
+        runs = [read_csv_columns(p) for p in paths]
         runs = [r for r in runs if r]
         if not runs:
             continue
@@ -112,8 +110,9 @@ def find_runs(directory: str | Path) -> list[Path]:
 def _summary(paths: Sequence[Path]) -> dict:
     hits = [steps_to_success(p) for p in paths]
     reached = [h for h in hits if h is not None]
-    final = [read_csv_columns(p)["success_rate"][-1] for p in paths if read_csv_columns(p)]
-    wall = [read_csv_columns(p)["wall_time_s"][-1] for p in paths if read_csv_columns(p)]
+    columns = [c for c in map(read_csv_columns, paths) if c]
+    final = [c["success_rate"][-1] for c in columns]
+    wall = [c["wall_time_s"][-1] for c in columns]
     return {"hits": hits, "reached": reached, "final": final, "wall": wall}
 
 
