@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: setup
-	$(BIN)/python recipes/point_umaze.py baseline --steps 5000 --out runs/demo/PointUMaze-none --overwrite
+	$(BIN)/python recipes/point_umaze.py pidcrl --steps 5000 --out runs/demo --overwrite
 
 test: setup
 	$(BIN)/python -m pytest tests

@@ -65,6 +65,12 @@ class AIMConfig:
     ahead on the trajectory, a goal-independent "progress" potential minimises the loss and
     the reward pulls every goal towards the same region; "random" goals (achieved states of any
     recent episode) make the potential peak at its goal (measured in ``docs/benchmarks.md``).
+
+    ``success_bonus`` (default 0, the reference's pure AIM reward) is added to the reward of
+    transitions that end within the success distance of their goal (after HER relabelling).
+    Measured on PointUMaze: the AIM potential peaks at the goal but is flat around it (0.19 of
+    f between the goal and 0.84 away, 0.025 of normalised reward per step), and OUTPACE's greedy
+    policy stopped 0.84 short of the final goal on every test episode after 80k steps.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -76,6 +82,7 @@ class AIMConfig:
     batch_size: int = 512
     buffer_size: int = 10_000
     her_strategy: str = "random"
+    success_bonus: float = 0.0
 
 
 @dataclass
@@ -226,7 +233,8 @@ def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACCon
     gives SAC's relabelled batches comes from goals it has seen.
     """
     cfg = config or AIMConfig()
-    loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin)
+    loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin,
+                   success_bonus=cfg.success_bonus, success_threshold=spec.distance_threshold)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
     buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, strategy=cfg.her_strategy)
     return loss, optim, buffer

@@ -1,4 +1,4 @@
-"""The ``pidcrl`` command line, and :func:`run_recipe` that recipe files call."""
+"""The ``pidcrl`` command line (recipe files use :func:`pidcrl.recipe.run_recipe`)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from pidcrl.checkpoint import CheckpointError
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 
-__all__ = ["main", "run_recipe", "default_run_dir"]
+__all__ = ["main", "default_run_dir"]
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
@@ -47,22 +48,23 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
     return outputs
 
 
-def run_recipe(phases: TrainConfig | dict[str, TrainConfig], argv: Sequence[str] | None = None, *,
-               description: str | None = None) -> list[Path]:
-    """Runs one phase of a recipe with command-line overrides (``--steps``, ``--seed``, ``--out``,
-    ``--set key=value``). ``phases`` maps phase names to configs; the first positional argument
-    picks one (default: the first). Returns the paths of the ``eval.csv`` files written."""
-    if isinstance(phases, TrainConfig):
-        phases = {"train": phases}
-    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("phase", nargs="?", choices=list(phases), default=next(iter(phases)),
-                        help="which phase to run (default: %(default)s)")
-    _add_train_args(parser)
-    args = parser.parse_args(argv)
-    try:
-        return _run(phases[args.phase], args)
-    except ConfigError as err:
-        parser.exit(2, f"error: {err}\n")
+def _palette(args: argparse.Namespace) -> int:
+    if args.palette_command == "train":
+        from pidcrl.palette import PaletteConfig
+        from pidcrl.palette.train import train_palette
+
+        overrides = list(args.overrides) + ([f"steps={args.steps}"] if args.steps is not None else [])
+        cfg = apply_overrides(PaletteConfig(), overrides).validate()
+        path = train_palette(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite,
+                             progress=not args.no_progress)
+        print(f"wrote {path}")
+        return 0
+    from pidcrl.palette.evaluate import write_palette_eval
+
+    path = write_palette_eval(args.checkpoint, args.data, args.out, k=args.k, sampler=args.sampler, steps=args.steps,
+                              episodes=args.episodes, seed=args.seed)
+    print(f"wrote {path}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -87,8 +89,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and success.png")
     p_report.add_argument("--title", default="")
 
+    p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
+    pal = p_pal.add_subparsers(dest="palette_command", required=True)
+    p_pt = pal.add_parser("train", help="train Palette on a recorded teacher dataset")
+    p_pt.add_argument("--data", type=Path, required=True, help="dataset folder (<teacher run>/dataset)")
+    p_pt.add_argument("--out", type=Path, required=True, help="output folder (palette.pt, checkpoint.pt, train_log.csv)")
+    p_pt.add_argument("--steps", type=int, help="optimiser steps")
+    p_pt.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a PaletteConfig key, e.g. --set unet.base_channels=32 (repeatable)")
+    p_pt.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p_pt.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    p_pt.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p_pe = pal.add_parser("eval", help="candidate quality on held-out recorded episodes, and a Fig. 2 grid")
+    p_pe.add_argument("--checkpoint", type=Path, required=True, help="palette.pt")
+    p_pe.add_argument("--data", type=Path, required=True, help="dataset folder")
+    p_pe.add_argument("--out", type=Path, required=True, help="folder for metrics.json, metrics.md, grid.png")
+    p_pe.add_argument("--k", type=int, default=8, help="candidates per heatmap")
+    p_pe.add_argument("--sampler", choices=["ddim", "ddpm"], help="default: the checkpoint's")
+    p_pe.add_argument("--steps", type=int, help="DDIM steps (default: the checkpoint's)")
+    p_pe.add_argument("--episodes", type=int, help="evaluate on the first N held-out episodes only")
+    p_pe.add_argument("--seed", type=int, default=0)
+
     args = parser.parse_args(argv)
     try:
+        if args.command == "palette":
+            return _palette(args)
         if args.command == "report":
             from pidcrl.report import write_report
 
@@ -114,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sim.reset(np.ones(1, dtype=bool))
             save_png(args.out, sim.render(0, width=args.width))
             print(f"wrote {args.out}")
-    except (ConfigError, ValueError) as err:
+    except (ConfigError, ValueError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -7,19 +7,15 @@ import difflib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
-from pidcrl.curricula import OutpaceConfig
+from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
 from pidcrl.mazes import get_maze
+from pidcrl.overrides import ConfigError, _tuples, apply_overrides
 
 __all__ = ["TrainConfig", "apply_overrides", "ConfigError", "CURRICULA"]
 
-CURRICULA = ("none", "outpace")
-
-
-class ConfigError(ValueError):
-    """A user-facing configuration mistake; the message names the fix."""
 
 
 @dataclass
@@ -45,6 +41,7 @@ class TrainConfig:
         agent: SAC settings.
         aim: AIM settings.
         outpace: OUTPACE settings (used when ``curriculum="outpace"``).
+        pidcrl: PIDCRL settings (used when ``curriculum="pidcrl"``).
     """
 
     maze: str = "PointUMaze"
@@ -63,6 +60,7 @@ class TrainConfig:
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
+    pidcrl: PIDCRLConfig = field(default_factory=PIDCRLConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""
@@ -103,6 +101,8 @@ class TrainConfig:
         for key in ("pool_size", "stride", "refresh_every", "top_k"):
             if getattr(self.outpace, key) <= 0:
                 raise ConfigError(f"outpace.{key} must be positive, got {getattr(self.outpace, key)}")
+        if self.curriculum == "pidcrl":
+            self.pidcrl.validate()
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -117,74 +117,9 @@ class TrainConfig:
         agent = SACConfig(**_tuples(data.pop("agent", {})))
         aim = AIMConfig(**_tuples(data.pop("aim", {})))
         outpace = OutpaceConfig(**_tuples(data.pop("outpace", {})))
-        return cls(agent=agent, aim=aim, outpace=outpace, **data)
+        pidcrl = PIDCRLConfig(**_tuples(data.pop("pidcrl", {})))
+        return cls(agent=agent, aim=aim, outpace=outpace, pidcrl=pidcrl, **data)
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":
         return cls.from_dict(json.loads(Path(path).read_text()))
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
-def _parse_value(text: str, current: Any) -> Any:
-    if isinstance(current, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"expected a boolean, got {text!r}")
-    if isinstance(current, int):
-        return int(float(text)) if "e" in text.lower() else int(text)
-    if isinstance(current, float):
-        return float(text)
-    if isinstance(current, tuple):
-        return tuple(int(v) for v in text.strip("()[] ").split(",") if v.strip())
-    return text
-
-
-def apply_overrides(cfg: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
-    """Applies ``"key=value"`` overrides (``"agent.batch_size=128"``, ``"agent.hidden=512,512,512"``).
-
-    Raises:
-        ConfigError: for a malformed override, an unknown key (suggesting the closest) or a
-            value of the wrong type.
-    """
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} is not of the form key=value (for example total_steps=5000)")
-        key, text = item.split("=", 1)
-        *path, leaf = key.strip().split(".")
-        target = cfg
-        for part in path:
-            names = [f.name for f in dataclasses.fields(target)]
-            if part not in names or not dataclasses.is_dataclass(getattr(target, part)):
-                raise ConfigError(_unknown(key, cfg))
-            target = getattr(target, part)
-        names = [f.name for f in dataclasses.fields(target)]
-        if leaf not in names or dataclasses.is_dataclass(getattr(target, leaf)):
-            raise ConfigError(_unknown(key, cfg))
-        try:
-            setattr(target, leaf, _parse_value(text.strip(), getattr(target, leaf)))
-        except ValueError as err:
-            raise ConfigError(f"bad value for {key}: {err}") from None
-    return cfg
-
-
-def _all_keys(obj, prefix="") -> list[str]:
-    keys = []
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            keys += _all_keys(value, prefix + f.name + ".")
-        else:
-            keys.append(prefix + f.name)
-    return keys
-
-
-def _unknown(key: str, cfg: TrainConfig) -> str:
-    known = _all_keys(cfg)
-    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    return f"unknown config key {key!r}.{hint} Known keys: {', '.join(known)}"

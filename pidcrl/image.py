@@ -278,6 +278,8 @@ def make_masks(
     stroke_segments: int = 4,
     stroke_length: tuple[float, float] = (0.2, 0.5),
     stroke_width: tuple[float, float] = (0.06, 0.15),
+    goals: Tensor | None = None,
+    goal_size: float = MARKER_SIZE,
 ) -> Tensor:
     """Path-based inpainting masks (paper IV-B), ``k`` per image, one batched call.
 
@@ -301,6 +303,12 @@ def make_masks(
         stroke_segments: segments in a stroke (a random polyline, its vertices kept in the image).
         stroke_length: ``(min, max)`` length of a segment, as a fraction of the larger side.
         stroke_width: ``(min, max)`` width of the stroke, as a fraction of the larger side.
+        goals: optional world ``(x, y)`` ``[B, 2]`` (``[2]`` unbatched): the square of side
+            ``goal_size`` around each goal (every pixel it touches) is masked as well. Training
+            passes the marker-free heatmap plus the target goal here: the marker must lie inside
+            the mask to be learned, and it then adds only the part of its square that the
+            dilated path does not already cover, so the mask's outline reveals far less of the
+            goal than the path of the marked image would (at inference there is no marker).
 
     Returns:
         bool ``[B, k, 1, H, W]`` (``[k, 1, H, W]`` for an unbatched image).
@@ -324,7 +332,11 @@ def make_masks(
     path = non_white(imgs).unsqueeze(1).to(torch.float32)  # [B, 1, H, W]
     if dilate > 0:
         path = F.max_pool2d(path, kernel_size=2 * dilate + 1, stride=1, padding=dilate)
-    mask = (path > 0).unsqueeze(1).expand(B, k, 1, H, W)
+    path = path > 0
+    if goals is not None:
+        g = _float(goals, device=dev).reshape(B, 2)
+        path = path | (_marker_coverage(g, geometry, float(goal_size), antialias=True) > 0).unsqueeze(1)
+    mask = path.unsqueeze(1).expand(B, k, 1, H, W)
     if random_fraction > 0:
         mask = mask | (torch.rand((B, k, 1, H, W), generator=generator, device=dev) < random_fraction)
 

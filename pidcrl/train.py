@@ -91,7 +91,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     agent = make_sac_agent(env, spec, cfg.agent)
     aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
     replay = make_her_replay_buffer(spec, cfg.agent)
-    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace)
+    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace, pidcrl=cfg.pidcrl)
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
     goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
                                     seed=cfg.seed)
@@ -178,7 +178,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
     _save(run_dir, cfg, agent, aim_loss, curriculum, collected)
     (run_dir / "summary.json").write_text(json.dumps(
         {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3),
-         "curriculum_time_s": round(curriculum_time, 3)}, indent=2) + "\n")
+         "curriculum_time_s": round(curriculum_time, 3),
+         **({"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {})}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
     plot_curriculum_goals(goals_path, spec, run_dir / "curriculum.png",

@@ -1,26 +1,27 @@
-"""PointNMaze: the pipeline's phases for this maze.
+"""PointNMaze: the whole PIDCRL pipeline for this maze (paper Fig. 1).
 
-Phases (the first positional argument; each writes a run directory):
+Phases (the first positional argument; see ``pidcrl.recipe``): ``pidcrl`` (default: PIDCRL with
+the palette phase's model, else the Palette checkpoint shipped with pidcrl), ``pipeline``
+(teacher -> palette -> pidcrl -> report, skipping what exists), ``teacher`` (OUTPACE, recording
+the dataset), ``palette``, ``outpace``, ``none``, ``report``. Everything lands under
+``runs/PointNMaze`` (``--out``)::
 
-* ``teacher`` (default): SAC + HER + AIM under the OUTPACE curriculum, recording every
-  training episode (trajectory, its goal, the next goal) to ``<run>/dataset``, the data
-  Palette learns from.
-* ``baseline``: the same agent aimed straight at the final goal (no curriculum).
-
-Run it directly, with overrides::
-
-    python recipes/point_nmaze.py teacher --steps 40000 --seed 0 1 2 --out runs/PointNMaze/outpace
-    python recipes/point_nmaze.py baseline --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
+    python recipes/point_nmaze.py                       # PIDCRL, 300k steps, seed 0
+    python recipes/point_nmaze.py pipeline --seed 0 1 2
+    python recipes/point_nmaze.py pidcrl --set pidcrl.selector=aim --seed 0 1 2
+    python recipes/point_nmaze.py outpace --seed 0 1 2
+    python recipes/point_nmaze.py none --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
 """
 
 from pidcrl.agent import AIMConfig
-from pidcrl.cli import run_recipe
 from pidcrl.config import TrainConfig
+from pidcrl.palette import PaletteConfig
+from pidcrl.recipe import Recipe, run_recipe
 
-AGENT = dict(maze="PointNMaze", total_steps=40_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0))
-
-TEACHER = TrainConfig(curriculum="outpace", record=True, **AGENT)
-BASELINE = TrainConfig(curriculum="none", **AGENT)
+RECIPE = Recipe(
+    agent=TrainConfig(maze="PointNMaze", total_steps=300_000, eval_every=10_000, aim=AIMConfig(penalty_coef=25.0)),
+    palette=PaletteConfig(resolution=32, steps=3000),
+)
 
 if __name__ == "__main__":
-    run_recipe({"teacher": TEACHER, "baseline": BASELINE}, description=__doc__)
+    run_recipe(RECIPE, description=__doc__)

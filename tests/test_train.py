@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint
-from pidcrl.cli import main, run_recipe
+from pidcrl.cli import main
+from pidcrl.recipe import run_recipe
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.dataset import load_trajectories
 from pidcrl.train import EVAL_COLUMNS, train
@@ -80,28 +81,63 @@ def test_truncated_checkpoint_is_reported(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
-def test_recipe_runs_with_overrides(tmp_path):
+TINY_PALETTE = ["steps=20", "resolution=16", "unet.base_channels=8", "unet.channel_mult=1,2", "unet.groups=4",
+                "unet.attention_heads=2", "batch_size=4", "schedule.num_timesteps=20", "schedule.beta_start=0.005",
+                "schedule.beta_end=0.4", "sampling.steps=2", "checkpoint_every=10", "num_threads=1"]
+
+
+def recipe_argv(phase, root, *extra):
+    argv = [phase, "--steps", "300", "--out", str(root), "--no-progress", "--set", "outpace.refresh_every=2"]
+    for item in TINY[1:]:
+        argv += ["--set", item]
+    for item in TINY_PALETTE:
+        argv += ["--palette-set", item]
+    return argv + list(extra)
+
+
+def test_recipe_pipeline_end_to_end(tmp_path):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_umaze
 
-    assert point_umaze.TEACHER.maze == "PointUMaze" and point_umaze.TEACHER.curriculum == "outpace"
-    phases = {"teacher": point_umaze.TEACHER, "baseline": point_umaze.BASELINE}
-    argv = ["--steps", "400", "--seed", "1", "--out", str(tmp_path / "r"), "--no-progress",
-            "--set", "outpace.refresh_every=2"]
-    for item in TINY[1:]:
-        argv += ["--set", item]
-    (eval_csv,) = run_recipe(phases, argv)  # the default phase: the recording teacher
-    cfg = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert cfg["seed"] == 1 and cfg["curriculum"] == "outpace"
-    assert len(_rows(eval_csv)) == 2
-    data = load_trajectories(tmp_path / "r" / "dataset")
-    assert data.batch_size == (4,) and data["positions"].shape == (4, 101, 2)
+    assert point_umaze.RECIPE.maze == "PointUMaze"
+    root = tmp_path / "r"
+    written = run_recipe(point_umaze.RECIPE, recipe_argv("pipeline", root, "--set", "pidcrl.k=2"))
+    teacher = root / "teacher" / "seed0"
+    data = load_trajectories(teacher / "dataset")
+    assert data.batch_size == (3,) and data["positions"].shape == (3, 101, 2)
     # episode i's "next goal" is the goal episode i + 1 was given
     torch.testing.assert_close(data["next_goal"][:-1], data["goal"][1:])
-    goals = _rows(tmp_path / "r" / "curriculum.csv")
+    goals = _rows(teacher / "curriculum.csv")
     assert [float(g["goal_x"]) for g in goals] == pytest.approx(data["goal"][:, 0].tolist(), abs=1e-4)
-    (eval_csv,) = run_recipe(phases, ["baseline"] + argv[:6] + ["--out", str(tmp_path / "b")])
-    assert json.loads((tmp_path / "b" / "config.json").read_text())["curriculum"] == "none"
+    assert (root / "palette" / "palette.pt").exists()
+    run = root / "pidcrl-aim_q" / "seed0"
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["curriculum"] == "pidcrl" and cfg["pidcrl"]["checkpoint"] == str(root / "palette" / "palette.pt")
+    assert len(_rows(run / "eval.csv")) == 1 and (run / "curriculum.png").exists()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["curriculum_stats"]["calls"] == 3
+    assert (root / "report" / "report.md").exists() and written[-1] == root / "report" / "report.md"
+    # a second pipeline call skips every finished phase and changes nothing
+    before = (run / "eval.csv").read_bytes(), (root / "palette" / "palette.pt").read_bytes()
+    run_recipe(point_umaze.RECIPE, recipe_argv("pipeline", root, "--set", "pidcrl.k=2"))
+    assert ((run / "eval.csv").read_bytes(), (root / "palette" / "palette.pt").read_bytes()) == before
+    # single phases: a baseline, and a refusal to overwrite
+    (eval_csv,) = run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--seed", "1"))
+    assert json.loads((root / "none" / "seed1" / "config.json").read_text())["curriculum"] == "none"
+    with pytest.raises(SystemExit):
+        run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--seed", "1"))
+
+
+def test_recipe_phase_errors(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
+    import point_nmaze
+
+    with pytest.raises(SystemExit):
+        run_recipe(point_nmaze.RECIPE, recipe_argv("palette", tmp_path))
+    assert "run the `teacher` phase first" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # PointNMaze has no shipped Palette checkpoint
+        run_recipe(point_nmaze.RECIPE, recipe_argv("pidcrl", tmp_path))
+    assert "ships no Palette checkpoint for PointNMaze" in capsys.readouterr().err
 
 
 def test_cli_reports_bad_input(capsys):

@@ -56,6 +56,9 @@ class AIMLoss(LossModule):
         margin: allowed change of f along one transition before the penalty engages.
         goal_noise_std: std of the noise added to goals for the "target" samples.
         reward_offset: the 0.1 of the reward normalisation.
+        success_bonus: added to the reward of transitions that end within ``success_threshold``
+            of the goal (0: the pure AIM reward of the reference).
+        success_threshold: the task's success distance.
     """
 
     @dataclass
@@ -84,7 +87,8 @@ class AIMLoss(LossModule):
     out_keys = ["loss_aim", "aim_wasserstein", "aim_penalty"]
 
     def __init__(self, potential_network: TensorDictModule, *, penalty_coef: float = 25.0, margin: float = 0.1,
-                 goal_noise_std: float = 0.1, reward_offset: float = 0.1):
+                 goal_noise_std: float = 0.1, reward_offset: float = 0.1, success_bonus: float = 0.0,
+                 success_threshold: float = 0.5):
         super().__init__()
         if penalty_coef < 0 or margin < 0 or goal_noise_std < 0:
             raise ValueError("penalty_coef, margin and goal_noise_std must be >= 0")
@@ -93,6 +97,8 @@ class AIMLoss(LossModule):
         self.margin = margin
         self.goal_noise_std = goal_noise_std
         self.reward_offset = reward_offset
+        self.success_bonus = float(success_bonus)
+        self.success_threshold = float(success_threshold)
         self.register_buffer("reward_loc", torch.zeros(()))
         self.register_buffer("reward_scale", torch.ones(()))
 
@@ -141,6 +147,9 @@ class AIMLoss(LossModule):
         """Writes the normalised AIM reward ``(f(s', g) - loc) / (2 scale)`` of each transition
         to ``tensor_keys.reward`` (``loc``, ``scale``: see :meth:`update_reward_normalisation`)."""
         k = self.tensor_keys
-        f = self.potential(tensordict.get(k.next_achieved_goal), tensordict.get(k.desired_goal))
-        tensordict.set(k.reward, (f - self.reward_loc) / (2 * self.reward_scale))
+        s_next, g = tensordict.get(k.next_achieved_goal), tensordict.get(k.desired_goal)
+        r = (self.potential(s_next, g) - self.reward_loc) / (2 * self.reward_scale)
+        if self.success_bonus:
+            r = r + self.success_bonus * ((s_next - g).norm(dim=-1, keepdim=True) <= self.success_threshold)
+        tensordict.set(k.reward, r)
         return tensordict

@@ -2,5 +2,6 @@
 
 from pidcrl.transforms.curriculum_goal import CurriculumGoal
 from pidcrl.transforms.heatmap import MarkerRecovery, PathMask, TrajectoryHeatmap
+from pidcrl.transforms.palette import PaletteInpainting
 
-__all__ = ["CurriculumGoal", "TrajectoryHeatmap", "PathMask", "MarkerRecovery"]
+__all__ = ["CurriculumGoal", "TrajectoryHeatmap", "PathMask", "MarkerRecovery", "PaletteInpainting"]

@@ -1,0 +1,190 @@
+"""PIDCRL (paper Algorithm 1): Palette inpaints the next curriculum goal from the last trajectory.
+
+After every batch of finished episodes (every ``every`` batches), one chain of TorchRL
+transforms runs on the episodes' TensorDict::
+
+    episodes [B, T] --TrajectoryHeatmap--> [B] (heatmap, last step, + start, episode)
+                    --PaletteInpainting--> candidate_goals [B, k, 2], candidate_valid [B, k]
+                    --GoalSelection------> curriculum_goal [B, 2]
+
+The first episodes aim at the final goal (line 3). Between inpainting calls (``every > 1``) the
+last selected goals are kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Compose
+
+from pidcrl.curricula.base import AgentNetworks, Curriculum
+from pidcrl.mazes import MazeSpec
+from pidcrl.palette.model import PaletteCheckpointError, load_palette
+from pidcrl.transforms.goal_selection import SELECTORS, make_selector
+from pidcrl.transforms.heatmap import TrajectoryHeatmap
+from pidcrl.transforms.palette import PaletteInpainting
+
+__all__ = ["PIDCRLConfig", "PIDCRL", "shipped_checkpoint"]
+
+
+@dataclass
+class PIDCRLConfig:
+    """PIDCRL settings.
+
+    Attributes:
+        checkpoint: Palette checkpoint (``palette.pt``); empty: the one shipped for the maze.
+        k: candidates per episode.
+        selector: ``"average"``, ``"aim"``, ``"q"``, ``"aim_q"`` (or a registered one).
+        every: run the inpainting after every ``every``-th batch of episodes.
+        temperature: softmax temperature of the score-based selectors.
+        q_weight: weight of Q in ``aim_q``.
+        aim_weight: weight of the AIM potential in ``aim_q``.
+        sampler: ``"ddim"`` or ``"ddpm"``; empty: the checkpoint's.
+        steps: DDIM steps; 0: the checkpoint's.
+    """
+
+    checkpoint: str = ""
+    k: int = 8
+    selector: str = "aim_q"
+    every: int = 1
+    temperature: float = 1.0
+    q_weight: float = 10.0
+    aim_weight: float = 1.0
+    sampler: str = ""
+    steps: int = 0
+
+    def validate(self) -> "PIDCRLConfig":
+        from pidcrl.overrides import ConfigError
+
+        if self.k < 1 or self.every < 1 or self.steps < 0 or not self.temperature >= 0:
+            raise ConfigError(f"pidcrl needs k >= 1, every >= 1, steps >= 0 and temperature >= 0, got {self}")
+        if self.selector not in SELECTORS:
+            raise ConfigError(f"unknown pidcrl.selector {self.selector!r}; known: {', '.join(SELECTORS)}")
+        if self.sampler not in ("", "ddim", "ddpm"):
+            raise ConfigError(f"pidcrl.sampler must be 'ddim', 'ddpm' or empty, got {self.sampler!r}")
+        if self.checkpoint and not Path(self.checkpoint).is_file():
+            raise ConfigError(f"pidcrl.checkpoint={self.checkpoint!r} does not exist: train a Palette model first "
+                              "(the recipe's `palette` phase) or leave it empty for the shipped one")
+        return self
+
+
+def shipped_checkpoint(spec: MazeSpec) -> Path:
+    """The Palette checkpoint shipped with pidcrl for ``spec`` (``pidcrl/data/palette/<maze>.pt``).
+
+    Raises:
+        PaletteCheckpointError: when none is shipped for that maze.
+    """
+    path = Path(str(resources.files("pidcrl") / "data" / "palette" / f"{spec.name}.pt"))
+    if not path.is_file():
+        raise PaletteCheckpointError(
+            f"pidcrl ships no Palette checkpoint for {spec.name}: train one (the recipe's `palette` phase, or "
+            f"`pidcrl palette train --data <teacher run>/dataset --out DIR`) and pass pidcrl.checkpoint=DIR/palette.pt")
+    return path
+
+
+class PIDCRL(Curriculum):
+    """Palette-inpainted curriculum goals.
+
+    Args:
+        spec: the maze.
+        config: :class:`PIDCRLConfig`.
+        seed: seed of the masks, the sampling noise and the selector.
+
+    Attributes:
+        calls: inpainting calls made; ``fallbacks``: episodes whose candidates were all invalid;
+        ``valid_fraction``: running mean of valid candidates; ``time_s``: wall time spent.
+    """
+
+    name = "pidcrl"
+
+    def __init__(self, spec: MazeSpec, config: PIDCRLConfig | None = None, *, seed: int = 0):
+        super().__init__(spec, seed=seed)
+        self.config = cfg = (config or PIDCRLConfig()).validate()
+        palette = load_palette(cfg.checkpoint or shipped_checkpoint(spec), spec)
+        sampling = None
+        if cfg.sampler or cfg.steps:
+            import dataclasses
+
+            base = palette.config.sampling
+            sampling = dataclasses.replace(base, sampler=cfg.sampler or base.sampler, steps=cfg.steps or base.steps)
+        self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
+                                         footprint=palette.config.footprint)
+        self.inpainting = PaletteInpainting(palette, spec=spec, k=cfg.k, sampling=sampling, seed=seed)
+        self.selector = None  # built on the first call, from the agent's networks
+        self.pipeline: Compose | None = None
+        self.batches = 0
+        self.calls = 0
+        self.candidates = 0
+        self.valid = 0
+        self.time_s = 0.0
+        self._last: torch.Tensor | None = None
+        self._selector_state = None  # (generator state, fallbacks) restored from a checkpoint
+
+    @property
+    def fallbacks(self) -> int:
+        return 0 if self.selector is None else self.selector.fallbacks
+
+    @property
+    def valid_fraction(self) -> float:
+        return self.valid / max(1, self.candidates)
+
+    def _build(self, networks: AgentNetworks) -> None:
+        cfg = self.config
+        self.selector = make_selector(cfg.selector, networks, temperature=cfg.temperature, q_weight=cfg.q_weight,
+                                      aim_weight=cfg.aim_weight, seed=int(torch.randint(2**31, (1,), generator=self.generator)))
+        self.pipeline = Compose(self.inpainting, self.selector)
+        if self._selector_state is not None:
+            self.selector.generator.set_state(self._selector_state[0])
+            self.selector.fallbacks = self._selector_state[1]
+
+    def propose(self, episodes: TensorDictBase, networks: AgentNetworks) -> TensorDictBase:
+        """Runs the transform chain on finished episodes ``[B, T]``; returns the ``[B]`` TensorDict
+        with the heatmaps, candidates, validity, selection and the chosen ``curriculum_goal``."""
+        if self.pipeline is None:
+            self._build(networks)
+        td = self.heatmap(episodes)  # [B]: last step + heatmap
+        td.set("start", episodes.get("achieved_goal")[:, 0])
+        # the fallback: the finished episode's curriculum goal (not a random-walk goal set after success)
+        td.set("desired_goal", episodes.get("desired_goal")[:, 0])
+        td.set("episode", episodes.select("observation", "action"))
+        return self.pipeline(td)
+
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+        self.batches += 1
+        if self._last is not None and (self.batches - 1) % self.config.every:
+            return self._last.clone()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            td = self.propose(episodes, networks)
+        self.calls += 1
+        self.candidates += td["candidate_valid"].numel()
+        self.valid += int(td["candidate_valid"].sum())
+        self._last = self.spec.clip_to_bounds(td["curriculum_goal"].float())
+        self.time_s += time.perf_counter() - t0
+        return self._last.clone()
+
+    def stats(self) -> dict[str, float]:
+        """Counters for the run summary."""
+        return {"calls": self.calls, "fallbacks": self.fallbacks, "valid_fraction": round(self.valid_fraction, 4),
+                "time_s": round(self.time_s, 3)}
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state.update(batches=self.batches, calls=self.calls, candidates=self.candidates, valid=self.valid,
+                     last=self._last, inpainting_generator=self.inpainting.generator.get_state(),
+                     selector_generator=None if self.selector is None else self.selector.generator.get_state(),
+                     fallbacks=self.fallbacks)
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.batches, self.calls = state["batches"], state["calls"]
+        self.candidates, self.valid, self._last = state["candidates"], state["valid"], state["last"]
+        self.inpainting.generator.set_state(state["inpainting_generator"])
+        if state["selector_generator"] is not None:
+            self._selector_state = (state["selector_generator"], state["fallbacks"])

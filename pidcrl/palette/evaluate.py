@@ -1,0 +1,180 @@
+"""Candidate quality of a Palette model on held-out recorded episodes (``pidcrl palette eval``).
+
+For each held-out episode ``i`` the heatmap of its trajectory (no marker) is inpainted ``k``
+times and the candidate goals are compared with the teacher's goal of episode ``i + 1``:
+
+* ``valid_fraction``: candidates with exactly one marker, in bounds and in free space;
+* ``distance_mean`` / ``distance_min``: distance from the teacher's next goal, mean over valid
+  candidates and best valid candidate per episode, averaged over episodes;
+* ``diversity``: mean pairwise distance between an episode's valid candidates;
+* ``latency_ms``: wall time of one call (``k`` candidates of one heatmap), median over calls;
+* ``status_*``: fraction of candidates per :class:`~pidcrl.image.MarkerStatus`.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from pidcrl.dataset import load_trajectories
+from pidcrl.image import MarkerStatus, draw_heatmap, to_uint8
+from pidcrl.palette.model import Palette, SamplerConfig, load_palette
+from pidcrl.palette.train import split_episodes
+
+__all__ = ["evaluate_palette", "save_palette_grid", "write_palette_eval", "held_out_episodes"]
+
+
+def _heatmaps(palette: Palette, episodes: TensorDict) -> torch.Tensor:
+    return draw_heatmap(episodes["positions"], palette.geometry, footprint=palette.config.footprint)
+
+
+def evaluate_palette(
+    palette: Palette,
+    episodes: TensorDict,
+    *,
+    k: int = 8,
+    sampling: SamplerConfig | None = None,
+    seed: int = 0,
+    progress: bool = False,
+) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """Quality metrics on recorded ``episodes`` ``[N]`` (one :meth:`Palette.propose` call each, as in the
+    curriculum loop).
+
+    Returns:
+        ``(metrics, per_episode)``: the figures above, and arrays ``goals`` ``[N, k, 2]``,
+        ``valid`` ``[N, k]``, ``status`` ``[N, k]``, ``target`` ``[N, 2]``.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    heat = _heatmaps(palette, episodes)
+    target = episodes["next_goal"].float()
+    goals, valid, status, times = [], [], [], []
+    it = range(episodes.shape[0])
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(it, desc="Palette eval", unit="episode")
+    for i in it:
+        t0 = time.perf_counter()
+        out = palette.propose(heat[i : i + 1], k=k, generator=gen, sampling=sampling)
+        times.append(time.perf_counter() - t0)
+        goals.append(out["goals"][0])
+        valid.append(out["valid"][0])
+        status.append(out["status"][0])
+    goals, valid, status = torch.stack(goals), torch.stack(valid), torch.stack(status)
+    dist = (goals - target[:, None]).norm(dim=-1)  # [N, k]
+    dist_valid = torch.where(valid, dist, torch.nan)
+    has = valid.any(1)
+    pair = (goals[:, :, None] - goals[:, None]).norm(dim=-1)  # [N, k, k]
+    both = valid[:, :, None] & valid[:, None] & ~torch.eye(k, dtype=torch.bool)
+    div = torch.where(both, pair, 0.0).sum((1, 2)) / both.sum((1, 2)).clamp_min(1)
+    metrics = {
+        "episodes": float(episodes.shape[0]),
+        "k": float(k),
+        "valid_fraction": valid.float().mean().item(),
+        "episodes_with_valid": has.float().mean().item(),
+        "distance_mean": dist_valid[has].nanmean(1).mean().item() if has.any() else float("nan"),
+        "distance_min": dist_valid[has].nan_to_num(float("inf")).amin(1).mean().item() if has.any() else float("nan"),
+        "diversity": div[both.sum((1, 2)) > 0].mean().item() if (both.sum((1, 2)) > 0).any() else float("nan"),
+        "latency_ms": 1000 * statistics.median(times),
+    }
+    for s in MarkerStatus:
+        metrics[f"status_{s.name.lower()}"] = (status == int(s)).float().mean().item()
+    per_episode = {"goals": goals.numpy(), "valid": valid.numpy(), "status": status.numpy(), "target": target.numpy()}
+    return metrics, per_episode
+
+
+def save_palette_grid(
+    path: str | Path,
+    palette: Palette,
+    episodes: TensorDict,
+    *,
+    k: int = 8,
+    sampling: SamplerConfig | None = None,
+    seed: int = 0,
+) -> Path:
+    """The paper's Fig. 2 as a PNG: per episode (rows) the input heatmap, one mask, the ``k``
+    inpainted images, and the maze with the recovered candidates (valid: blue, invalid: grey
+    crosses) and the teacher's next goal (green star)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pidcrl.plotting import plot_maze, save_figure
+
+    gen = torch.Generator().manual_seed(seed)
+    heat = _heatmaps(palette, episodes)
+    n = episodes.shape[0]
+    fig, axes = plt.subplots(n, k + 3, figsize=(1.3 * (k + 3), 1.4 * n), squeeze=False)
+    for i in range(n):
+        out = palette.propose(heat[i : i + 1], k=k, generator=gen, sampling=sampling)
+        row = axes[i]
+        row[0].imshow(to_uint8(heat[i]))
+        row[1].imshow(out["masks"][0, 0, 0].numpy(), cmap="gray_r")
+        for j in range(k):
+            row[2 + j].imshow(to_uint8(out["images"][0, j]))
+            row[2 + j].set_title("ok" if out["valid"][0, j] else MarkerStatus(int(out["status"][0, j])).name.lower(),
+                                 fontsize=6, pad=2)
+        ax = row[-1]
+        plot_maze(ax, palette.spec)
+        g, v = out["goals"][0].numpy(), out["valid"][0].numpy()
+        ax.scatter(*g[v].T, s=12, c="tab:blue", zorder=3)
+        ax.scatter(*np.nan_to_num(g[~v], nan=-1e3).T, s=12, c="grey", marker="x", zorder=3)
+        ax.scatter(*episodes["next_goal"][i].numpy(), s=40, c="tab:green", marker="*", zorder=4)
+        for a in row:
+            a.set_xticks([])
+            a.set_yticks([])
+    for a, title in zip(axes[0], ["input", "mask"] + [f"out {j}" for j in range(k)] + ["candidates"]):
+        a.set_title(title, fontsize=7) if a.get_title() == "" else a.set_title(f"{title}\n{a.get_title()}", fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def held_out_episodes(palette: Palette, data: str | Path) -> TensorDict:
+    """The recorded episodes a model was not trained on (its config's ``holdout_fraction``)."""
+    dataset = load_trajectories(data)
+    if dataset["meta"]["maze"] != palette.spec.name:
+        raise ValueError(f"{data} is a {dataset['meta']['maze']} recording, the model is for {palette.spec.name}")
+    _, held = split_episodes(dataset.shape[0], palette.config.holdout_fraction)
+    if len(held) == 0:
+        raise ValueError(f"the model was trained on every episode of {data} (holdout_fraction=0): nothing held out")
+    return dataset[held]
+
+
+def write_palette_eval(
+    checkpoint: str | Path,
+    data: str | Path,
+    out: str | Path,
+    *,
+    k: int = 8,
+    sampler: str | None = None,
+    steps: int | None = None,
+    episodes: int | None = None,
+    seed: int = 0,
+) -> Path:
+    """``pidcrl palette eval``: ``metrics.json``, ``metrics.md`` and ``grid.png`` in ``out``."""
+    import dataclasses
+    import json
+
+    palette = load_palette(checkpoint)
+    held = held_out_episodes(palette, data)
+    if episodes is not None:
+        held = held[: int(episodes)]
+    base = palette.config.sampling
+    sampling = dataclasses.replace(base, sampler=sampler or base.sampler, steps=steps or base.steps)
+    metrics, _ = evaluate_palette(palette, held, k=k, sampling=sampling, seed=seed, progress=True)
+    metrics["sampler"] = sampling.sampler
+    metrics["steps"] = sampling.steps if sampling.sampler == "ddim" else palette.schedule.num_timesteps
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    lines = ["| metric | value |", "|---|---|"] + [
+        f"| {key} | {value:.4g} |" if isinstance(value, float) else f"| {key} | {value} |" for key, value in metrics.items()]
+    (out / "metrics.md").write_text(f"# Palette candidates: {checkpoint}\n\n" + "\n".join(lines) + "\n")
+    save_palette_grid(out / "grid.png", palette, held[:: max(1, len(held) // 8)][:8], k=k, sampling=sampling, seed=seed)
+    return out / "metrics.md"

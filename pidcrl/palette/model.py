@@ -1,0 +1,323 @@
+"""The trained Palette model as one object: network, schedule, image geometry, masks, sampler.
+
+A :class:`Palette` is what a checkpoint holds and what the curriculum uses: it turns trajectory
+heatmaps (no goal marker) into ``k`` inpainted images each and reads ``k`` candidate goals back
+from them. Everything that must agree between training and inference (the maze, the geometry,
+the heatmap footprint, the marker size, the mask settings) is stored with the weights, so that
+a checkpoint cannot be used with a different image language by accident.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pidcrl.geometry import PixelGeometry
+from pidcrl.image import MARKER_SIZE, make_masks, recover_markers
+from pidcrl.mazes import MazeSpec, get_maze
+from pidcrl.overrides import ConfigError, config_from_dict
+from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
+from pidcrl.palette.unet import PaletteUNet, UNetConfig
+
+__all__ = ["MaskConfig", "SamplerConfig", "PaletteConfig", "Palette", "load_palette", "PaletteCheckpointError",
+           "CHECKPOINT_FORMAT"]
+
+CHECKPOINT_FORMAT = "pidcrl-palette"
+CHECKPOINT_VERSION = 1
+
+
+class PaletteCheckpointError(CheckpointError):
+    """A Palette checkpoint that is missing, unreadable, of another format, or made for another
+    maze or image geometry; the message names the fix."""
+
+
+@dataclass
+class MaskConfig:
+    """Inpainting masks (:func:`pidcrl.image.make_masks`), the same at training and inference.
+
+    Attributes:
+        dilate: path dilation in pixels (room around the path where a goal can be drawn).
+        random_fraction: probability that any other pixel is masked.
+        box_prob: probability that a mask also gets a random box.
+        stroke_prob: probability that a mask also gets a brush stroke.
+        mask_goal: at training, also mask the target marker's square (the paper's training mask:
+            the path of the marked image, marker included). Without it the training mask comes
+            from the marker-free heatmap exactly as at inference, but then only the markers that
+            lie inside the dilated path (28 % of a PointUMaze OUTPACE recording at dilate 3) are
+            ever drawn by the model, and it learns to leave a marker out: measured on held-out
+            episodes, 47 % of 1000-step DDPM samples and 69 % of 4-step DDIM samples had none,
+            against 38 % (4-step DDIM) with ``mask_goal`` (docs/benchmarks.md).
+    """
+
+    dilate: int = 2
+    random_fraction: float = 0.05
+    box_prob: float = 0.0
+    stroke_prob: float = 0.0
+    mask_goal: bool = True
+
+
+@dataclass
+class SamplerConfig:
+    """How candidates are sampled.
+
+    Attributes:
+        sampler: ``"ddim"`` (deterministic, ``steps`` model calls) or ``"ddpm"`` (all ``T`` steps).
+        steps: DDIM steps.
+        clip_x0: clip the predicted clean image to ``[-1, 1]`` (DDIM recomputes the noise from it).
+        bf16: run the network under bf16 autocast (CPUs with AMX / AVX512-bf16).
+    """
+
+    sampler: str = "ddim"
+    steps: int = 4
+    clip_x0: bool = True
+    bf16: bool = False
+
+
+@dataclass
+class PaletteConfig:
+    """Palette training and its image language.
+
+    Attributes:
+        resolution: pixels of the image's larger side (a multiple of the UNet's downsampling).
+        footprint: heatmap disc diameter in world units.
+        marker_size: goal marker side in world units.
+        unet: the network.
+        schedule: the noise schedule.
+        mask: the masks.
+        sampling: sampling defaults stored with the model.
+        steps: optimiser steps.
+        batch_size: images per step.
+        lr: AdamW learning rate (after a linear warm-up).
+        warmup_steps: learning-rate warm-up.
+        weight_decay: AdamW weight decay.
+        grad_clip: gradient-norm clip (0: none).
+        ema_decay: decay of the EMA weights used for sampling, with warm-up
+            ``min(ema_decay, (1 + n) / (10 + n))``.
+        holdout_fraction: last fraction of the recorded episodes kept out of training (evaluation).
+        checkpoint_every: steps between resumable checkpoints.
+        seed: seed of the data order, masks, noise and initial weights.
+        num_threads: torch threads.
+        bf16: train under bf16 autocast (fp32 master weights).
+    """
+
+    resolution: int = 32
+    footprint: float = 1.0
+    marker_size: float = MARKER_SIZE
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    sampling: SamplerConfig = field(default_factory=SamplerConfig)
+    steps: int = 4000
+    batch_size: int = 32
+    lr: float = 3e-4
+    warmup_steps: int = 100
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    holdout_fraction: float = 0.1
+    checkpoint_every: int = 500
+    seed: int = 0
+    num_threads: int = 2
+    bf16: bool = False
+
+    def validate(self) -> "PaletteConfig":
+        """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError`."""
+        try:
+            self.unet.validate()
+            self.schedule.validate()
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+        d = self.unet.downsampling
+        if self.resolution <= 0 or self.resolution % max(d, 8):
+            raise ConfigError(f"resolution={self.resolution} must be a positive multiple of {max(d, 8)} "
+                              f"(the UNet halves the image {len(self.unet.channel_mult) - 1} times and the "
+                              f"geometry rounds sides to multiples of 8); try {max(8, 8 * round(self.resolution / 8))}")
+        for key in ("steps", "batch_size", "checkpoint_every", "num_threads"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"{key} must be positive, got {getattr(self, key)}")
+        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and 0 <= self.holdout_fraction < 1):
+            raise ConfigError(f"need lr > 0, 0 <= ema_decay < 1 and 0 <= holdout_fraction < 1, got lr={self.lr}, "
+                              f"ema_decay={self.ema_decay}, holdout_fraction={self.holdout_fraction}")
+        if not (self.footprint > 0 and self.marker_size > 0):
+            raise ConfigError("footprint and marker_size must be positive")
+        _check_sampler(self.sampling, self.schedule.num_timesteps)
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PaletteConfig":
+        return config_from_dict(cls, data)
+
+
+def _check_sampler(s: SamplerConfig, num_timesteps: int) -> None:
+    if s.sampler not in ("ddim", "ddpm"):
+        raise ConfigError(f"sampling.sampler must be 'ddim' or 'ddpm', got {s.sampler!r}")
+    if not 1 <= s.steps <= num_timesteps:
+        raise ConfigError(f"sampling.steps must be in [1, {num_timesteps}], got {s.steps}")
+
+
+def maze_signature(spec: MazeSpec) -> dict[str, Any]:
+    """What must match between a checkpoint's maze and an env's: the layout and the goal space."""
+    return {"name": spec.name, "maze_map": [list(r) for r in spec.maze_map], "cell_size": spec.cell_size,
+            "offset": list(spec.offset), "goal_low": list(spec.goal_low), "goal_high": list(spec.goal_high)}
+
+
+class Palette:
+    """A Palette inpainting model for one maze and image geometry.
+
+    Args:
+        spec: the maze.
+        config: the configuration it was (or is being) trained with.
+        network: the noise predictor (the EMA weights for sampling); built from ``config`` if ``None``.
+    """
+
+    def __init__(self, spec: MazeSpec, config: PaletteConfig, network: PaletteUNet | None = None):
+        self.spec = spec
+        self.config = config.validate()
+        self.geometry = PixelGeometry.from_maze(spec, resolution=config.resolution)
+        d = config.unet.downsampling
+        if self.geometry.height % d or self.geometry.width % d:
+            raise ConfigError(f"the {spec.name} image is {self.geometry.height}x{self.geometry.width} at resolution "
+                              f"{config.resolution}: both sides must be multiples of {d} for unet.channel_mult="
+                              f"{config.unet.channel_mult}; use fewer levels or another resolution")
+        self.network = (network or PaletteUNet(config.unet)).eval()
+        self.schedule = NoiseSchedule(config.schedule)
+
+    @property
+    def min_marker_pixels(self) -> int:
+        """Dark blobs smaller than a quarter of the drawn marker's area are sampling noise, not markers."""
+        return max(1, int(0.25 * (self.config.marker_size / self.geometry.pixel_size) ** 2))
+
+    # --------------------------------------------------------------- images
+    def masks(self, heatmaps: Tensor, *, k: int, generator: torch.Generator, goals: Tensor | None = None) -> Tensor:
+        """``k`` masks per heatmap ``[B, 3, H, W]`` -> bool ``[B, k, 1, H, W]`` (the config's settings)."""
+        m = self.config.mask
+        return make_masks(heatmaps, self.geometry, generator=generator, k=k, dilate=m.dilate,
+                          random_fraction=m.random_fraction, box_prob=m.box_prob, stroke_prob=m.stroke_prob,
+                          goals=goals, goal_size=self.config.marker_size)
+
+    @torch.no_grad()
+    def inpaint(
+        self,
+        heatmaps: Tensor,
+        masks: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        sampling: SamplerConfig | None = None,
+    ) -> Tensor:
+        """Inpaints ``heatmaps`` ``[B, 3, H, W]`` under ``masks`` ``[B, k, 1, H, W]`` (all ``B * k``
+        images in one batch) -> ``[B, k, 3, H, W]``."""
+        s = sampling or self.config.sampling
+        _check_sampler(s, self.schedule.num_timesteps)
+        B, k = masks.shape[:2]
+        H, W = self.geometry.shape
+        if tuple(heatmaps.shape[-2:]) != (H, W):
+            raise ValueError(f"heatmaps are {tuple(heatmaps.shape[-2:])}, this Palette model works on {H}x{W} images "
+                             f"of {self.spec.name}; draw them with Palette.geometry")
+        known = heatmaps[:, None].expand(B, k, 3, H, W).reshape(B * k, 3, H, W).float()
+        m = masks.reshape(B * k, 1, H, W)
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if s.bf16 else contextlib.nullcontext()
+        with ctx:
+            out = sample(self.network, self.schedule, known, m, sampler=s.sampler, steps=s.steps,
+                         generator=generator, clip_x0=s.clip_x0)
+        return out.float().reshape(B, k, 3, H, W)
+
+    def propose(
+        self,
+        heatmaps: Tensor,
+        *,
+        k: int,
+        generator: torch.Generator,
+        sampling: SamplerConfig | None = None,
+    ) -> dict[str, Tensor]:
+        """Heatmaps ``[B, 3, H, W]`` -> ``k`` candidate goals each.
+
+        Returns:
+            A dict with ``masks`` ``[B, k, 1, H, W]``, ``images`` ``[B, k, 3, H, W]``, ``goals``
+            ``[B, k, 2]``, ``valid`` ``[B, k]`` and ``status`` ``[B, k]``
+            (:class:`~pidcrl.image.MarkerStatus`).
+        """
+        masks = self.masks(heatmaps, k=k, generator=generator)
+        images = self.inpaint(heatmaps, masks, generator=generator, sampling=sampling)
+        goals, valid, status = recover_markers(images, self.geometry, self.spec, marker_size=self.config.marker_size,
+                                               min_blob_pixels=self.min_marker_pixels)
+        return {"masks": masks, "images": images, "goals": goals, "valid": valid, "status": status}
+
+    # ----------------------------------------------------------- checkpoint
+    def state(self) -> dict[str, Any]:
+        """The inference checkpoint: format tag, maze, geometry, config and the (EMA) weights."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "maze": maze_signature(self.spec),
+            "geometry": dataclasses.asdict(self.geometry),
+            "config": self.config.to_dict(),
+            "network": self.network.state_dict(),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Writes the inference checkpoint atomically; returns ``path``."""
+        save_checkpoint(path, self.state())
+        return Path(path)
+
+    def check_compatible(self, spec: MazeSpec, geometry: PixelGeometry | None = None) -> None:
+        """Raises :class:`PaletteCheckpointError` when this model was made for another maze or geometry."""
+        if maze_signature(spec) != maze_signature(self.spec):
+            raise PaletteCheckpointError(
+                f"this Palette model was trained on {self.spec.name}, not on {spec.name} (or on a different layout "
+                f"or goal space): train one on {spec.name}'s recording (`pidcrl palette train --data ...`)")
+        if geometry is not None and geometry != self.geometry:
+            raise PaletteCheckpointError(
+                f"image geometry {geometry} differs from the model's {self.geometry}: draw heatmaps with "
+                "Palette.geometry (the checkpoint's resolution)")
+
+
+def load_palette(path: str | Path, spec: MazeSpec | str | None = None) -> Palette:
+    """Loads a Palette checkpoint (an inference ``palette.pt`` or a resumable training checkpoint).
+
+    Args:
+        path: the checkpoint file.
+        spec: if given, the maze the model must match (refused otherwise).
+
+    Raises:
+        PaletteCheckpointError: missing, truncated, foreign or mismatched checkpoint.
+    """
+    try:
+        state = load_checkpoint(path)
+    except CheckpointError as err:
+        raise PaletteCheckpointError(str(err)) from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise PaletteCheckpointError(f"{path} is not a Palette checkpoint; pass the palette.pt written by "
+                                     "`pidcrl palette train`")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise PaletteCheckpointError(f"{path} is Palette checkpoint version {state.get('version')}, this pidcrl "
+                                     f"reads version {CHECKPOINT_VERSION}; retrain it with this version")
+    sig = state["maze"]
+    try:
+        own = get_maze(sig["name"])
+    except ValueError:
+        own = None
+    if own is None or maze_signature(own) != sig:
+        raise PaletteCheckpointError(f"{path} was trained on a maze {sig['name']!r} whose layout is not the "
+                                     "registered one; register that maze or retrain")
+    try:
+        config = PaletteConfig.from_dict(state["config"])
+        palette = Palette(own, config)
+        palette.network.load_state_dict(state["network"])
+    except (ConfigError, RuntimeError, KeyError, TypeError) as err:
+        raise PaletteCheckpointError(f"{path} does not match this pidcrl's Palette network ({err}); retrain it") from None
+    if dataclasses.asdict(palette.geometry) != state["geometry"]:
+        raise PaletteCheckpointError(f"{path}: its image geometry {state['geometry']} is not what this pidcrl draws "
+                                     f"for {own.name} ({palette.geometry}); retrain it")
+    if spec is not None:
+        palette.check_compatible(get_maze(spec))
+    return palette

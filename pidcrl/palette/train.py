@@ -1,0 +1,197 @@
+"""Palette training from a recorded trajectory dataset (paper IV-C).
+
+Each training image pairs episode ``i``'s trajectory heatmap with the curriculum goal of episode
+``i + 1`` drawn as the black marker; images and masks are drawn on the fly from the recorded
+positions with the tensor functions of :mod:`pidcrl.image` (the same functions the
+``TrajectoryHeatmap`` and ``PathMask`` transforms wrap). AdamW with a linear warm-up, gradient
+clipping, EMA weights with warm-up (sampling uses them), a progress bar, a CSV log, and
+resumable checkpoints written atomically every ``checkpoint_every`` steps.
+
+Output directory::
+
+    config.json       the PaletteConfig
+    train_log.csv     step, loss, lr, wall_time_s
+    checkpoint.pt     resumable: EMA and raw weights, optimiser, generator, step
+    palette.pt        the inference checkpoint (EMA weights only), written at the end
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+
+from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pidcrl.dataset import load_trajectories
+from pidcrl.image import draw_goal, draw_heatmap
+from pidcrl.mazes import get_maze
+from pidcrl.overrides import ConfigError
+from pidcrl.palette.diffusion import palette_loss
+from pidcrl.palette.model import Palette, PaletteConfig
+
+__all__ = ["train_palette", "split_episodes", "training_batch"]
+
+
+def split_episodes(num_episodes: int, holdout_fraction: float) -> tuple[Tensor, Tensor]:
+    """``(train, held_out)`` episode indices; the held-out ones are spread evenly over the
+    recording (so they cover the whole curriculum, early and late)."""
+    n_hold = int(round(num_episodes * holdout_fraction))
+    if n_hold == 0:
+        return torch.arange(num_episodes), torch.zeros(0, dtype=torch.long)
+    held = torch.linspace(0, num_episodes - 1, n_hold + 2)[1:-1].round().long().unique()
+    keep = torch.ones(num_episodes, dtype=torch.bool)
+    keep[held] = False
+    return torch.nonzero(keep).flatten(), held
+
+
+def training_batch(palette: Palette, data: TensorDict, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Images (episode's heatmap + next goal's marker) ``[B, 3, H, W]`` and their training masks
+    ``[B, 1, H, W]`` (the inference masks of the marker-free heatmap; plus the marker's square
+    with ``mask.mask_goal``) for a batch of recorded episodes ``data`` ``[B]``."""
+    cfg = palette.config
+    heat = draw_heatmap(data["positions"], palette.geometry, footprint=cfg.footprint)
+    goals = data["next_goal"]
+    x0 = draw_goal(heat, goals, palette.geometry, size=cfg.marker_size)
+    masks = palette.masks(heat, k=1, generator=generator, goals=goals if cfg.mask.mask_goal else None)[:, 0]
+    return x0, masks
+
+
+def _prepare(out: Path, cfg: PaletteConfig, *, resume: bool, overwrite: bool) -> dict | None:
+    cfg_path, ckpt = out / "config.json", out / "checkpoint.pt"
+    if resume:
+        if not ckpt.exists():
+            raise CheckpointError(f"nothing to resume in {out} (no checkpoint.pt); start without --resume")
+        saved, now = json.loads(cfg_path.read_text()), json.loads(json.dumps(cfg.to_dict()))
+        if saved != now:
+            diff = [k for k in set(saved) | set(now) if saved.get(k) != now.get(k)]
+            raise ConfigError(f"{out} was started with a different config (differs in {sorted(diff)}); resume with "
+                              "the same settings, or start afresh with --overwrite")
+        return load_checkpoint(ckpt)
+    if (cfg_path.exists() or ckpt.exists()) and not overwrite:
+        raise ConfigError(f"{out} already holds a Palette run; pass --resume to continue it or --overwrite to replace it")
+    if overwrite:
+        for name in ("checkpoint.pt", "palette.pt", "train_log.csv", "config.json"):
+            (out / name).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    return None
+
+
+def train_palette(
+    config: PaletteConfig,
+    data: str | Path,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Trains a Palette model on a recorded dataset; returns the path of ``palette.pt``.
+
+    Args:
+        config: the configuration.
+        data: a dataset folder written by :class:`~pidcrl.dataset.TrajectoryRecorder`.
+        out: the output directory.
+        resume: continue from ``out/checkpoint.pt`` (same config required).
+        overwrite: replace a run already in ``out``.
+        progress: show a progress bar.
+
+    Raises:
+        ConfigError: bad config, or ``out`` already holds a run (without ``resume``/``overwrite``).
+        DatasetError: missing dataset or wrong schema version.
+        CheckpointError: ``resume`` without a readable checkpoint.
+    """
+    cfg = config.validate()
+    out = Path(out)
+    dataset = load_trajectories(data)
+    meta = dataset["meta"]
+    spec = get_maze(meta["maze"])
+    train_idx, _ = split_episodes(dataset.shape[0], cfg.holdout_fraction)
+    if len(train_idx) == 0:
+        raise ConfigError(f"{data} holds {dataset.shape[0]} episodes: nothing left to train on")
+    state = _prepare(out, cfg, resume=resume, overwrite=overwrite)
+
+    torch.manual_seed(cfg.seed)
+    palette = Palette(spec, cfg)
+    net = palette.network.train()
+    ema = copy.deepcopy(net).eval().requires_grad_(False)
+    palette.network = ema
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step, order = 0, torch.zeros(0, dtype=torch.long)
+    if state is not None:
+        net.load_state_dict(state["train"]["network"])
+        ema.load_state_dict(state["network"])
+        opt.load_state_dict(state["train"]["optimizer"])
+        gen.set_state(state["train"]["generator"])
+        step, order = state["train"]["step"], state["train"]["order"]
+
+    log_path = out / "train_log.csv"
+    if state is None or not log_path.exists():
+        log_path.write_text("step,loss,lr,wall_time_s\n")
+    else:  # drop rows logged after the checkpoint (a crash between checkpoints)
+        rows = log_path.read_text().splitlines()
+        log_path.write_text("\n".join([rows[0]] + [r for r in rows[1:] if int(r.split(",")[0]) <= step]) + "\n")
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.num_threads)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc=f"Palette {spec.name}", unit="step")
+    t0 = time.perf_counter() - (state["train"]["wall_time_s"] if state else 0.0)
+    running = 0.0
+    try:
+        with log_path.open("a", newline="") as f:
+            log = csv.writer(f)
+            while step < cfg.steps:
+                if len(order) < cfg.batch_size:
+                    order = torch.cat([order, train_idx[torch.randperm(len(train_idx), generator=gen)]])
+                idx, order = order[: cfg.batch_size], order[cfg.batch_size:]
+                x0, masks = training_batch(palette, dataset[idx], gen)
+                lr = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+                for group in opt.param_groups:
+                    group["lr"] = lr
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    loss = palette_loss(net, palette.schedule, x0, masks, generator=gen)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"Palette loss is {loss.item()} at step {step}; the last good checkpoint "
+                                             f"is {out / 'checkpoint.pt'} (try a lower lr)")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                step += 1
+                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+                with torch.no_grad():
+                    torch._foreach_lerp_(list(ema.parameters()), list(net.parameters()), 1 - decay)
+                    for b_ema, b in zip(ema.buffers(), net.buffers()):
+                        b_ema.copy_(b)
+                running = loss.item() if step == 1 else 0.98 * running + 0.02 * loss.item()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{running:.4f}")
+                if step % 50 == 0 or step == cfg.steps:
+                    log.writerow([step, f"{loss.item():.6f}", f"{lr:.3g}", f"{time.perf_counter() - t0:.2f}"])
+                    f.flush()
+                if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                    f.flush()
+                    ckpt = palette.state()
+                    ckpt["train"] = {"network": net.state_dict(), "optimizer": opt.state_dict(),
+                                     "generator": gen.get_state(), "step": step, "order": order,
+                                     "wall_time_s": time.perf_counter() - t0, "data": str(data)}
+                    save_checkpoint(out / "checkpoint.pt", ckpt)
+    finally:
+        torch.set_num_threads(threads)
+        if bar is not None:
+            bar.close()
+    return palette.save(out / "palette.pt")
+

@@ -1,0 +1,164 @@
+"""A maze's whole pipeline (paper Fig. 1) as one object, and the command line of a recipe file.
+
+Phases, each writing under one root folder (default ``runs/<maze>``)::
+
+    teacher   OUTPACE, recording the trajectory dataset   -> <root>/teacher/seed<S>/dataset
+    palette   Palette trained on that dataset              -> <root>/palette/palette.pt
+    pidcrl    PIDCRL with that model (else the shipped one) -> <root>/pidcrl-<selector>/seed<n>
+    outpace   OUTPACE without recording (the baseline)     -> <root>/outpace/seed<n>
+    none      no curriculum                                -> <root>/none/seed<n>
+    report    curves, steps-to-success table, goal picture -> <root>/report
+    pipeline  teacher -> palette -> pidcrl -> report, skipping each phase whose output exists
+
+A single phase refuses to replace an existing run unless ``--overwrite`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from pidcrl.checkpoint import CheckpointError
+from pidcrl.config import TrainConfig
+from pidcrl.overrides import ConfigError, apply_overrides
+from pidcrl.palette.model import PaletteConfig
+
+__all__ = ["Recipe", "run_recipe", "PHASES"]
+
+PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report")
+
+
+@dataclass
+class Recipe:
+    """One maze's pipeline.
+
+    Attributes:
+        agent: the RL settings every phase shares (maze, budget, SAC, AIM, ...).
+        palette: the Palette settings.
+        teacher_seed: seed of the recording teacher run.
+    """
+
+    agent: TrainConfig
+    palette: PaletteConfig = field(default_factory=PaletteConfig)
+    teacher_seed: int = 0
+
+    @property
+    def maze(self) -> str:
+        return self.agent.maze
+
+    def train_config(self, curriculum: str, *, seed: int, overrides: Sequence[str] = (), record: bool = False,
+                     checkpoint: str = "") -> TrainConfig:
+        cfg = TrainConfig.from_dict(self.agent.to_dict())
+        cfg.curriculum, cfg.seed, cfg.record = curriculum, seed, record
+        if checkpoint:
+            cfg.pidcrl.checkpoint = checkpoint
+        return apply_overrides(cfg, list(overrides)).validate()
+
+
+def _parser(description: str | None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("phase", nargs="?", choices=PHASES, default="pidcrl", help="which phase to run (default: %(default)s)")
+    p.add_argument("--out", type=Path, help="root folder of the recipe's runs (default runs/<maze>)")
+    p.add_argument("--steps", type=int, help="environment steps of the RL phases (total_steps)")
+    p.add_argument("--seed", type=int, nargs="+", help="seeds of the RL phases (teacher: the recipe's teacher seed)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig key of the RL phases, e.g. --set pidcrl.selector=aim (repeatable)")
+    p.add_argument("--palette-set", dest="palette_overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a PaletteConfig key of the palette phase, e.g. --palette-set steps=500")
+    p.add_argument("--checkpoint", type=Path, help="Palette checkpoint for the pidcrl phase (default: the palette "
+                   "phase's, else the one shipped with pidcrl)")
+    p.add_argument("--overwrite", action="store_true", help="replace runs already in the output folders")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    return p
+
+
+def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str, *, seeds, record=False,
+              checkpoint="", skip_existing=False) -> list[Path]:
+    from pidcrl.train import train
+
+    overrides = list(args.overrides) + ([f"total_steps={args.steps}"] if args.steps is not None else [])
+    out = []
+    for seed in seeds:
+        cfg = recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
+        run_dir = root / folder / f"seed{seed}"
+        if skip_existing and (run_dir / "summary.json").exists():
+            print(f"skip {run_dir} (done)")
+            out.append(run_dir / "eval.csv")
+            continue
+        out.append(train(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
+        print(f"wrote {out[-1]}")
+    return out
+
+
+def _selector(recipe: Recipe, args) -> str:
+    cfg = apply_overrides(TrainConfig.from_dict(recipe.agent.to_dict()), args.overrides)
+    return cfg.pidcrl.selector
+
+
+def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> Path:
+    from pidcrl.palette.train import train_palette
+
+    out = root / "palette"
+    if skip_existing and (out / "palette.pt").exists():
+        print(f"skip {out} (done)")
+        return out / "palette.pt"
+    data = root / "teacher" / f"seed{recipe.teacher_seed}" / "dataset"
+    if not (data / "meta.json").exists():
+        raise ConfigError(f"no teacher dataset at {data}: run the `teacher` phase first (or `pipeline`)")
+    cfg = apply_overrides(PaletteConfig.from_dict(recipe.palette.to_dict()), args.palette_overrides).validate()
+    path = train_palette(cfg, data, out, overwrite=args.overwrite, progress=not args.no_progress,
+                         resume=(out / "checkpoint.pt").exists() and not args.overwrite and skip_existing)
+    print(f"wrote {path}")
+    return path
+
+
+def _report(recipe: Recipe, root: Path) -> Path:
+    from pidcrl.report import write_report
+
+    groups = {}
+    for d in sorted(root.iterdir()) if root.exists() else []:
+        if d.is_dir() and d.name not in ("palette", "report", "teacher") and any(d.glob("seed*/eval.csv")):
+            groups[d.name] = d
+    if not groups:
+        raise ConfigError(f"no finished runs under {root}: run a phase first")
+    path = write_report(groups, root / "report", title=f"{recipe.maze}")
+    print(f"wrote {path}")
+    return path
+
+
+def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description: str | None = None) -> list[Path]:
+    """Runs a recipe phase from command-line arguments (see the module docstring); returns the
+    files written (``eval.csv`` of the RL runs, ``palette.pt``, the report)."""
+    parser = _parser(description)
+    args = parser.parse_args(argv)
+    root = args.out or Path("runs") / recipe.maze
+    seeds = args.seed or [recipe.agent.seed]
+    try:
+        if args.phase == "teacher":
+            return _rl_phase(recipe, args, root, "outpace", "teacher", seeds=args.seed or [recipe.teacher_seed],
+                             record=True)
+        if args.phase == "palette":
+            return [_palette_phase(recipe, args, root)]
+        if args.phase in ("outpace", "none"):
+            return _rl_phase(recipe, args, root, args.phase, args.phase, seeds=seeds)
+        if args.phase == "report":
+            return [_report(recipe, root)]
+        own = root / "palette" / "palette.pt"
+        if args.phase == "pidcrl":
+            ckpt = str(args.checkpoint or (own if own.exists() else ""))
+            return _rl_phase(recipe, args, root, "pidcrl", f"pidcrl-{_selector(recipe, args)}", seeds=seeds,
+                             checkpoint=ckpt)
+        # pipeline
+        tseed = recipe.teacher_seed
+        done = []
+        done += _rl_phase(recipe, args, root, "outpace", "teacher", seeds=[tseed], record=True, skip_existing=True)
+        done.append(_palette_phase(recipe, args, root, skip_existing=True))
+        done += _rl_phase(recipe, args, root, "pidcrl", f"pidcrl-{_selector(recipe, args)}", seeds=seeds,
+                          checkpoint=str(args.checkpoint or own), skip_existing=True)
+        done.append(_report(recipe, root))
+        return done
+    except (ConfigError, CheckpointError) as err:
+        parser.exit(2, f"error: {err}\n")
+

@@ -1,0 +1,291 @@
+"""TorchRL transforms that choose the next curriculum goal among Palette's candidates (paper IV-D).
+
+Each selector reads ``candidate_goals`` ``[..., k, 2]`` and ``candidate_valid`` ``[..., k]`` and
+writes ``curriculum_goal`` ``[..., 2]``, ``selection_fallback`` ``[...]`` (no valid candidate:
+the previous curriculum goal, read from ``fallback_key``, is kept) and, for the score-based
+selectors, ``selection_probs`` ``[..., k]``. Invalid candidates are never chosen (probability 0).
+``fallbacks`` counts the fallbacks since construction.
+
+Selectors (shared reference section 5):
+
+* :class:`AverageSelection` - the mean of the valid candidates.
+* :class:`AIMSelection` - ``softmax(-f(s0, g) / temperature)``: ``f`` is the AIM potential
+  (high near the goal, so ``-f(s0, g)`` is AIM's estimate of the temporal distance from the
+  start state ``s0`` to ``g``): goals that AIM judges farther from the start are preferred. The
+  potential normalises its inputs itself, exactly as it did in training.
+* :class:`QSelection` - ``softmax(Q(g) / temperature)``: ``Q(g)`` is the twin-Q mean averaged
+  over the last episode's observations and actions with ``g`` substituted as the goal: goals the
+  agent already values (reachable from where it went) are preferred.
+* :class:`AIMQSelection` - ``softmax((w_q Q(g) - w_aim f(s0, g)) / temperature)``, reference
+  weights ``w_q = 10``, ``w_aim = 1``.
+
+A new selector is one subclass of :class:`ScoreSelection` with a ``scores`` method (and a
+``from_networks`` constructor if it needs the agent), registered with :func:`register_selector`.
+"""
+
+from __future__ import annotations
+
+import abc
+import inspect
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+__all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
+           "SELECTORS", "register_selector", "make_selector", "twin_q_over_trajectory"]
+
+
+class GoalSelection(Transform, abc.ABC):
+    """Base class: valid candidates -> one goal per heatmap, with the fallback.
+
+    Args:
+        in_keys: (candidate goals ``[..., k, 2]``, candidate validity ``[..., k]``).
+        out_key: the chosen goal ``[..., 2]``.
+        fallback_key: the goal used when no candidate is valid (the episode's own curriculum goal).
+        fallback_flag_key: bool ``[...]``, ``True`` where the fallback was used.
+        seed: seed of the selector's generator (softmax sampling).
+    """
+
+    def __init__(
+        self,
+        *,
+        in_keys: tuple[NestedKey, NestedKey] = ("candidate_goals", "candidate_valid"),
+        out_key: NestedKey = "curriculum_goal",
+        fallback_key: NestedKey = "desired_goal",
+        fallback_flag_key: NestedKey = "selection_fallback",
+        seed: int | None = None,
+    ):
+        super().__init__(in_keys=list(in_keys), out_keys=[out_key, fallback_flag_key])
+        self.fallback_key = fallback_key
+        self.fallbacks = 0
+        self.seed = torch.Generator().seed() if seed is None else int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    @abc.abstractmethod
+    def choose(self, tensordict: TensorDictBase, goals: Tensor, valid: Tensor) -> Tensor:
+        """Goals ``[B, 2]`` from candidates ``[B, k, 2]`` of which ``valid`` ``[B, k]`` (each row has
+        at least one valid candidate); ``tensordict`` is flattened to ``[B]``."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        goals = tensordict.get(self.in_keys[0])
+        valid = tensordict.get(self.in_keys[1]).to(torch.bool) & torch.isfinite(goals).all(-1)
+        batch = valid.shape[:-1]
+        flat = tensordict.reshape(-1) if tensordict.batch_dims else tensordict.unsqueeze(0)
+        g, v = goals.reshape(-1, *goals.shape[-2:]), valid.reshape(-1, valid.shape[-1])
+        has = v.any(-1)
+        fallback = flat.get(self.fallback_key).reshape(-1, 2).to(g.dtype)
+        chosen = fallback.clone()
+        if has.any():
+            # rows without a valid candidate get a dummy one so that every selector sees >= 1 valid
+            v_safe = v | ~has[:, None]
+            g_safe = torch.where(v_safe[..., None] & v[..., None], g, fallback[:, None])
+            chosen = torch.where(has[:, None], self.choose(flat, g_safe.nan_to_num(0.0), v_safe), fallback)
+        self._has = has
+        self.fallbacks += int((~has).sum())
+        tensordict.set(self.out_keys[0], chosen.reshape(*batch, 2))
+        tensordict.set(self.out_keys[1], (~has).reshape(batch))
+        return tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self.forward(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        src = observation_spec[self.in_keys[1]]
+        batch, dev = src.shape[:-1], src.device
+        observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, 2), dtype=torch.float32, device=dev)
+        observation_spec[self.out_keys[1]] = Binary(shape=batch, dtype=torch.bool, device=dev)
+        return observation_spec
+
+
+class AverageSelection(GoalSelection):
+    """The mean of the valid candidates (deterministic)."""
+
+    def choose(self, tensordict, goals, valid):
+        w = valid.to(goals.dtype)[..., None]
+        return (goals * w).sum(-2) / w.sum(-2)
+
+
+class ScoreSelection(GoalSelection):
+    """Samples a candidate from ``softmax(scores / temperature)`` over the valid ones (``temperature=0``:
+    the best-scoring one). Writes the probabilities to ``probs_key``.
+
+    Args:
+        temperature: softmax temperature (> 0), or 0 for the arg-max.
+        probs_key: where the selection probabilities ``[..., k]`` are written.
+        **kwargs: see :class:`GoalSelection`.
+    """
+
+    def __init__(self, *, temperature: float = 1.0, probs_key: NestedKey = "selection_probs", **kwargs):
+        if not temperature >= 0:
+            raise ValueError(f"temperature must be >= 0, got {temperature!r}")
+        super().__init__(**kwargs)
+        self.out_keys = self.out_keys + [probs_key]
+        self.temperature = float(temperature)
+        self._probs: Tensor | None = None
+
+    @abc.abstractmethod
+    def scores(self, tensordict: TensorDictBase, goals: Tensor) -> Tensor:
+        """Scores ``[B, k]`` of candidates ``[B, k, 2]`` (higher = preferred)."""
+
+    def choose(self, tensordict, goals, valid):
+        s = self.scores(tensordict, goals).to(torch.float32)
+        s = torch.where(valid, s, -torch.inf)
+        if self.temperature == 0:
+            probs = torch.nn.functional.one_hot(s.argmax(-1), s.shape[-1]).to(torch.float32)
+        else:
+            probs = torch.softmax(s / self.temperature, dim=-1)
+        probs = torch.where(valid, probs, 0.0)
+        idx = torch.multinomial(probs, 1, generator=self.generator)[:, 0]
+        self._probs = probs
+        return goals[torch.arange(goals.shape[0]), idx]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._probs = None
+        out = super().forward(tensordict)
+        valid = tensordict.get(self.in_keys[1])
+        if self._probs is None:  # no row had a valid candidate
+            probs = torch.zeros(valid.shape)
+        else:
+            probs = torch.where(self._has[:, None], self._probs, 0.0).reshape(valid.shape)
+        out.set(self.out_keys[2], probs)
+        return out
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec = super().transform_observation_spec(observation_spec)
+        src = observation_spec[self.in_keys[1]]
+        observation_spec[self.out_keys[2]] = Unbounded(shape=src.shape, dtype=torch.float32, device=src.device)
+        return observation_spec
+
+
+def _aim_scores(aim_loss, start: Tensor, goals: Tensor) -> Tensor:
+    """``f(s0, g)`` ``[B, k]`` for starts ``[B, 2]`` and candidates ``[B, k, 2]``."""
+    s0 = start[:, None].expand_as(goals).to(goals.dtype)
+    with torch.no_grad():
+        return aim_loss.potential(s0, goals)[..., 0]
+
+
+def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
+    """Mean over the twin Q-networks and over the episode's steps of ``Q(o_t, g, a_t)`` for every
+    candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
+    B, k = goals.shape[:2]
+    T = episode.shape[-1]
+    obs = episode.get("observation")[:, None].expand(B, k, T, -1)
+    act = episode.get("action")[:, None].expand(B, k, T, -1)
+    g = goals[:, :, None].expand(B, k, T, 2).to(obs.dtype)
+    net = sac_loss.qvalue_network
+    params = sac_loss.qvalue_network_params
+    qs = []
+    with torch.no_grad():
+        for i in range(params.shape[0]):
+            with params[i].to_module(net):
+                qs.append(net.module(obs, g, act))
+    return torch.stack(qs).mean(0)[..., 0].mean(-1)
+
+
+class AIMSelection(ScoreSelection):
+    """``softmax(-f(s0, g) / temperature)`` (see the module docstring).
+
+    Args:
+        aim_loss: the :class:`~pidcrl.objectives.AIMLoss` (its current potential is used).
+        start_key: the episode's start position ``[..., 2]``.
+        **kwargs: see :class:`ScoreSelection`.
+    """
+
+    def __init__(self, aim_loss, *, start_key: NestedKey = "start", **kwargs):
+        super().__init__(**kwargs)
+        self.aim_loss = aim_loss
+        self.start_key = start_key
+
+    @classmethod
+    def from_networks(cls, networks, **kwargs) -> "AIMSelection":
+        return cls(networks.aim_loss, **kwargs)
+
+    def scores(self, tensordict, goals):
+        return -_aim_scores(self.aim_loss, tensordict.get(self.start_key).reshape(-1, 2), goals)
+
+
+class QSelection(ScoreSelection):
+    """``softmax(Q(g) / temperature)`` (see the module docstring).
+
+    Args:
+        sac_loss: torchrl's ``SACLoss`` (its current twin Q-networks are used).
+        episode_key: the last episode ``[..., T]`` with ``observation`` and ``action``.
+        **kwargs: see :class:`ScoreSelection`.
+    """
+
+    def __init__(self, sac_loss, *, episode_key: NestedKey = "episode", **kwargs):
+        super().__init__(**kwargs)
+        self.sac_loss = sac_loss
+        self.episode_key = episode_key
+
+    @classmethod
+    def from_networks(cls, networks, **kwargs) -> "QSelection":
+        return cls(networks.sac_loss, **kwargs)
+
+    def scores(self, tensordict, goals):
+        return twin_q_over_trajectory(self.sac_loss, tensordict.get(self.episode_key), goals)
+
+
+class AIMQSelection(ScoreSelection):
+    """``softmax((q_weight Q(g) - aim_weight f(s0, g)) / temperature)`` (see the module docstring)."""
+
+    def __init__(self, sac_loss, aim_loss, *, q_weight: float = 10.0, aim_weight: float = 1.0,
+                 start_key: NestedKey = "start", episode_key: NestedKey = "episode", **kwargs):
+        super().__init__(**kwargs)
+        self.sac_loss, self.aim_loss = sac_loss, aim_loss
+        self.q_weight, self.aim_weight = float(q_weight), float(aim_weight)
+        self.start_key, self.episode_key = start_key, episode_key
+
+    @classmethod
+    def from_networks(cls, networks, **kwargs) -> "AIMQSelection":
+        return cls(networks.sac_loss, networks.aim_loss, **kwargs)
+
+    def scores(self, tensordict, goals):
+        q = twin_q_over_trajectory(self.sac_loss, tensordict.get(self.episode_key), goals)
+        f = _aim_scores(self.aim_loss, tensordict.get(self.start_key).reshape(-1, 2), goals)
+        return self.q_weight * q - self.aim_weight * f
+
+
+SELECTORS: dict[str, type[GoalSelection]] = {
+    "average": AverageSelection,
+    "aim": AIMSelection,
+    "q": QSelection,
+    "aim_q": AIMQSelection,
+}
+
+
+def register_selector(name: str, cls: type[GoalSelection]) -> type[GoalSelection]:
+    """Makes ``cls`` available to :func:`make_selector` (and to ``pidcrl.selector=name``)."""
+    if not (isinstance(cls, type) and issubclass(cls, GoalSelection)):
+        raise TypeError(f"a selector must be a GoalSelection subclass, got {cls!r}")
+    SELECTORS[name] = cls
+    return cls
+
+
+def make_selector(name: str, networks: Any = None, **kwargs) -> GoalSelection:
+    """The selector called ``name``, built from the agent's ``networks`` when it needs them."""
+    if name not in SELECTORS:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(SELECTORS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown goal selector {name!r}.{hint} Known: {', '.join(SELECTORS)}")
+    cls = SELECTORS[name]
+    accepted = set()
+    for klass in cls.__mro__:  # keyword arguments the class (or a base it forwards **kwargs to) takes
+        if "__init__" in vars(klass):
+            accepted |= set(inspect.signature(klass.__init__).parameters)
+    kwargs = {k: v for k, v in kwargs.items() if k in accepted}
+    if hasattr(cls, "from_networks"):
+        if networks is None:
+            raise ValueError(f"selector {name!r} needs the agent's networks")
+        return cls.from_networks(networks, **kwargs)
+    return cls(**kwargs)

@@ -1,0 +1,151 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from pidcrl.curricula import AgentNetworks
+from pidcrl.transforms.goal_selection import (
+    SELECTORS,
+    AIMQSelection,
+    AIMSelection,
+    AverageSelection,
+    GoalSelection,
+    QSelection,
+    ScoreSelection,
+    make_selector,
+    register_selector,
+    twin_q_over_trajectory,
+)
+
+
+def candidates(goals, valid, fallback=(9.0, 9.0)):
+    goals = torch.as_tensor(goals, dtype=torch.float32)
+    B = goals.shape[0]
+    return TensorDict({
+        "candidate_goals": goals,
+        "candidate_valid": torch.as_tensor(valid),
+        "desired_goal": torch.tensor(fallback).expand(B, 2).clone(),
+        "start": torch.zeros(B, 2),
+        "episode": TensorDict({"observation": torch.zeros(B, 5, 6), "action": torch.zeros(B, 5, 2)}, [B, 5]),
+    }, [B])
+
+
+class FakeAIM:
+    """Potential f(s, g) = -|g - s| (high near s): AIM's temporal distance from s is |g - s|."""
+
+    def potential(self, achieved_goal, desired_goal):
+        return -(desired_goal - achieved_goal).norm(dim=-1, keepdim=True)
+
+
+class QNet(nn.Module):
+    """Q(o, g, a) = g_x (twin copies differ by a constant)."""
+
+    def __init__(self, bias):
+        super().__init__()
+        self.bias = nn.Parameter(torch.tensor(float(bias)))
+
+    def forward(self, obs, goal, action):
+        return goal[..., :1] + self.bias
+
+
+class FakeSAC:
+    """What the Q selectors read of torchrl's SACLoss: ``qvalue_network`` (a module with a ``.module``)
+    and the stacked ``qvalue_network_params``."""
+
+    def __init__(self):
+        from tensordict import TensorDict as TD
+        from tensordict.nn import TensorDictModule
+
+        self.qvalue_network = TensorDictModule(QNet(0.0), in_keys=["observation", "desired_goal", "action"],
+                                               out_keys=["state_action_value"])
+        self.qvalue_network_params = TD.from_modules(TensorDictModule(QNet(1.0), ["o", "g", "a"], ["q"]),
+                                                     TensorDictModule(QNet(3.0), ["o", "g", "a"], ["q"]),
+                                                     as_module=True)
+
+
+GOALS = [[[1.0, 0.0], [3.0, 0.0], [8.0, 0.0], [5.0, 0.0]]]
+
+
+def test_average_is_the_mean_of_valid_candidates():
+    td = AverageSelection(seed=0)(candidates(GOALS, [[True, True, False, True]]))
+    torch.testing.assert_close(td["curriculum_goal"], torch.tensor([[3.0, 0.0]]))
+    assert not td["selection_fallback"].any()
+
+
+@pytest.mark.parametrize("cls", [AverageSelection, AIMSelection, QSelection, AIMQSelection])
+def test_invalid_candidates_are_never_chosen_and_fallback_engages(cls):
+    nets = AgentNetworks(sac_loss=FakeSAC(), aim_loss=FakeAIM())
+    sel = cls.from_networks(nets, seed=0) if hasattr(cls, "from_networks") else cls(seed=0)
+    goals = [[[1.0, 0.0], [3.0, 0.0], [8.0, 0.0], [float("nan")] * 2]] * 2 + [[[1.0, 1.0]] * 4]
+    valid = [[False, True, False, True], [False, False, True, False], [False] * 4]
+    for _ in range(30):
+        td = sel(candidates(goals, valid))
+        torch.testing.assert_close(td["curriculum_goal"][0], torch.tensor([3.0, 0.0]))  # the NaN one is invalid
+        torch.testing.assert_close(td["curriculum_goal"][1], torch.tensor([8.0, 0.0]))
+        torch.testing.assert_close(td["curriculum_goal"][2], torch.tensor([9.0, 9.0]))  # fallback
+        assert td["selection_fallback"].tolist() == [False, False, True]
+        if isinstance(sel, ScoreSelection):
+            assert td["selection_probs"][0].tolist() == [0.0, 1.0, 0.0, 0.0] and not td["selection_probs"][2].any()
+    assert sel.fallbacks == 30
+
+
+def test_aim_prefers_the_goal_aim_ranks_farthest_from_the_start():
+    sel = AIMSelection(FakeAIM(), temperature=0.5, seed=0)
+    td = sel(candidates(GOALS, [[True] * 4]))
+    probs = td["selection_probs"][0]
+    assert probs.argmax() == 2 and (probs.diff()[:1] > 0).all()  # 8 > 5 > 3 > 1 away from s0 = (0, 0)
+    picks = torch.stack([sel(candidates(GOALS, [[True] * 4]))["curriculum_goal"][0, 0] for _ in range(200)])
+    assert (picks == 8.0).float().mean() > 0.9
+    assert AIMSelection(FakeAIM(), temperature=0)(candidates(GOALS, [[True] * 4]))["curriculum_goal"][0, 0] == 8.0
+
+
+def test_q_prefers_the_higher_valued_candidate_and_averages_twins_over_the_trajectory():
+    sac = FakeSAC()
+    td = candidates(GOALS, [[True] * 4])
+    q = twin_q_over_trajectory(sac, td["episode"], td["candidate_goals"])
+    torch.testing.assert_close(q, torch.tensor([[1.0, 3.0, 8.0, 5.0]]) + 2.0)  # mean bias of the twins = 2
+    out = QSelection(sac, temperature=0.1, seed=0)(td)
+    assert out["curriculum_goal"][0, 0] == 8.0
+
+
+def test_aim_q_weights():
+    sac, aim = FakeSAC(), FakeAIM()
+    td = candidates(GOALS, [[True] * 4])
+    # q_weight * (g_x + 2) - aim_weight * (-|g|) = 10 (g_x + 2) + g_x: largest for the largest g_x
+    out = AIMQSelection(sac, aim, temperature=0.0, seed=0)(td.clone())
+    assert out["curriculum_goal"][0, 0] == 8.0
+    # a negative Q weight flips the preference to the lowest-valued candidate
+    out = AIMQSelection(sac, aim, q_weight=-10.0, aim_weight=0.0, temperature=0.0)(td.clone())
+    assert out["curriculum_goal"][0, 0] == 1.0
+
+
+def test_a_new_selector_is_one_class():
+    class Nearest(ScoreSelection):
+        def scores(self, tensordict, goals):
+            return -goals.norm(dim=-1)
+
+    register_selector("nearest", Nearest)
+    try:
+        sel = make_selector("nearest", temperature=0.0)
+        assert sel(candidates(GOALS, [[True] * 4]))["curriculum_goal"][0, 0] == 1.0
+    finally:
+        SELECTORS.pop("nearest")
+    with pytest.raises(ValueError, match="Did you mean 'aim_q'"):
+        make_selector("aim-q")
+    with pytest.raises(TypeError):
+        register_selector("bad", dict)
+    assert issubclass(AverageSelection, GoalSelection)
+
+
+def test_selector_in_compose_and_on_replay_buffer():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import Compose
+
+    td = candidates(GOALS * 3, [[True, False, True, False]] * 3)
+    out = Compose(AverageSelection(seed=0))(td.clone())
+    torch.testing.assert_close(out["curriculum_goal"], torch.tensor([[4.5, 0.0]] * 3))
+    rb = ReplayBuffer(storage=LazyTensorStorage(10))
+    rb.append_transform(AverageSelection(seed=0))
+    rb.extend(td)
+    sample = rb.sample(4)
+    torch.testing.assert_close(sample["curriculum_goal"], torch.tensor([[4.5, 0.0]] * 4))

@@ -1,0 +1,259 @@
+import json
+
+import pytest
+import torch
+
+from pidcrl.dataset import TrajectoryRecorder, load_trajectories
+from pidcrl.image import MarkerStatus, draw_goal, draw_heatmap, make_masks, non_white
+from pidcrl.mazes import MAZES
+from pidcrl.overrides import ConfigError, apply_overrides
+from pidcrl.palette import (
+    NoiseSchedule,
+    Palette,
+    PaletteCheckpointError,
+    PaletteConfig,
+    PaletteUNet,
+    SamplerConfig,
+    ScheduleConfig,
+    UNetConfig,
+    ddim_sample,
+    ddpm_sample,
+    load_palette,
+    palette_loss,
+)
+from pidcrl.palette.diffusion import ddim_timesteps
+from pidcrl.palette.train import split_episodes, train_palette, training_batch
+
+U = MAZES["PointUMaze"]
+TINY_UNET = dict(base_channels=8, channel_mult=(1, 2), groups=4, attention_heads=2)
+
+
+def tiny_config(**kw) -> PaletteConfig:
+    cfg = PaletteConfig(resolution=16, unet=UNetConfig(**TINY_UNET), schedule=ScheduleConfig(num_timesteps=100, beta_start=1e-3, beta_end=0.2),
+                        num_threads=1, checkpoint_every=50)
+    return apply_overrides(cfg, [f"{k}={v}" for k, v in kw.items()])
+
+
+def oracle(schedule: NoiseSchedule, x0: torch.Tensor):
+    """A 'model' that returns the true noise of x_t given the clean image x0."""
+    def model(cond, x_t, mask, t):
+        return schedule.predict_eps(x_t, t.round().long(), x0)
+    return model
+
+
+# ------------------------------------------------------------------------ schedule
+def test_q_sample_statistics():
+    s = NoiseSchedule()
+    x0 = torch.full((20000, 1, 1, 1), 0.6)
+    for t in (0, 250, 999):
+        tt = torch.full((20000,), t)
+        x = s.q_sample(x0, tt, torch.randn(x0.shape, generator=torch.Generator().manual_seed(t)))
+        a = s.alphas_cumprod[t].item()
+        assert abs(x.mean().item() - a**0.5 * 0.6) < 0.02
+        assert abs(x.std().item() - (1 - a) ** 0.5) < 0.02
+    assert s.alphas_cumprod[-1] < 1e-4  # x_T is (almost) pure noise
+
+
+def test_trailing_timesteps_start_at_T_minus_one():
+    assert ddim_timesteps(1000, 4) == [999, 749, 499, 249]
+    assert ddim_timesteps(1000, 1) == [999]
+    assert ddim_timesteps(10, 10) == list(range(9, -1, -1))
+    with pytest.raises(ValueError):
+        ddim_timesteps(1000, 0)
+
+
+# ------------------------------------------------------------------------ samplers
+@pytest.mark.parametrize("steps", [1, 4, 25])
+def test_ddim_given_the_true_noise_returns_x0(steps):
+    s = NoiseSchedule(ScheduleConfig(num_timesteps=100))
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.rand((3, 3, 8, 8), generator=g, dtype=torch.float64) * 2 - 1
+    mask = torch.rand((3, 1, 8, 8), generator=g) < 0.5
+    known = torch.where(mask, 0.0, x0)  # masked pixels are unknown to the sampler
+    out = ddim_sample(oracle(s, x0), s, known, mask, steps=steps, generator=g)
+    torch.testing.assert_close(out, x0, atol=1e-9, rtol=0)
+
+
+def test_ddpm_given_the_true_noise_returns_x0():
+    s = NoiseSchedule(ScheduleConfig(num_timesteps=100))
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.rand((2, 3, 8, 8), generator=g, dtype=torch.float64) * 2 - 1
+    mask = torch.ones((2, 1, 8, 8), dtype=torch.bool)
+    out = ddpm_sample(oracle(s, x0), s, torch.zeros_like(x0), mask, generator=g)
+    torch.testing.assert_close(out, x0, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_known_pixels_are_unchanged_after_sampling(sampler):
+    torch.manual_seed(0)
+    net = PaletteUNet(UNetConfig(**TINY_UNET))
+    for p in net.parameters():  # a non-trivial (random) network: zero-initialised layers get weights too
+        torch.nn.init.normal_(p, std=0.2)
+    s = NoiseSchedule(ScheduleConfig(num_timesteps=20))
+    g = torch.Generator().manual_seed(2)
+    known = torch.rand((4, 3, 16, 16), generator=g) * 2 - 1
+    mask = torch.rand((4, 1, 16, 16), generator=g) < 0.3
+    fn = ddim_sample if sampler == "ddim" else ddpm_sample
+    out = fn(net, s, known, mask, generator=g)
+    m = mask.expand_as(known)
+    assert torch.equal(out[~m], known[~m])
+    assert not torch.equal(out[m], known[m])
+
+
+def test_ddim_matches_diffusers_scheduler():
+    diffusers = pytest.importorskip("diffusers")  # dev-only extra: pip install -e '.[dev]'
+    s = NoiseSchedule()
+    sched = diffusers.DDIMScheduler(num_train_timesteps=1000, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
+                                    clip_sample=False, timestep_spacing="trailing", set_alpha_to_one=True)
+    sched.set_timesteps(5)
+    assert [int(t) for t in sched.timesteps] == ddim_timesteps(1000, 5)
+
+    def model(cond, x_t, mask, t):  # any deterministic function of (x_t, t)
+        return torch.sin(3 * x_t + t[:, None, None, None] / 100)
+
+    g = torch.Generator().manual_seed(0)
+    mask = torch.ones((2, 1, 8, 8), dtype=torch.bool)
+    ours = ddim_sample(model, s, torch.zeros(2, 3, 8, 8, dtype=torch.float64), mask, steps=5, generator=g,
+                       clip_x0=False)
+    x = torch.randn((2, 3, 8, 8), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    for t in sched.timesteps:
+        x = sched.step(model(None, x, None, torch.full((2,), float(t), dtype=torch.float64)), t, x).prev_sample
+    torch.testing.assert_close(ours, x, atol=1e-8, rtol=1e-6)
+
+
+# ------------------------------------------------------------------------ loss and net
+def test_loss_counts_masked_pixels_only():
+    s = NoiseSchedule(ScheduleConfig(num_timesteps=10))
+    x0 = torch.zeros(2, 3, 8, 8)
+    mask = torch.zeros(2, 1, 8, 8, dtype=torch.bool)
+    mask[..., :4] = True
+
+    def make(outside):
+        def model(cond, x_t, m, t):
+            assert torch.equal(x_t[~m.expand_as(x_t)], x0[~m.expand_as(x0)])  # known pixels enter clean
+            assert torch.equal(cond[m.expand_as(cond)], torch.zeros(int(m.sum()) * 3))
+            return torch.where(m, 0.0, outside)
+        return model
+
+    a = palette_loss(make(0.0), s, x0, mask, generator=torch.Generator().manual_seed(0))
+    b = palette_loss(make(123.0), s, x0, mask, generator=torch.Generator().manual_seed(0))
+    assert a.item() == b.item() and 0.7 < a.item() < 1.3  # E[noise^2] = 1 over the masked pixels
+
+
+def test_unet_shapes_zero_init_and_size_check():
+    net = PaletteUNet(UNetConfig(base_channels=16, channel_mult=(1, 2, 2)))
+    x = torch.randn(2, 3, 32, 24)
+    out = net(x, x, torch.ones(2, 1, 32, 24), torch.tensor([3.0, 900.0]))
+    assert out.shape == x.shape and torch.equal(out, torch.zeros_like(out))  # zero-initialised output layer
+    with pytest.raises(ValueError, match="multiples of 4"):
+        net(torch.randn(1, 3, 30, 32), torch.randn(1, 3, 30, 32), torch.ones(1, 1, 30, 32), torch.ones(1))
+    with pytest.raises(ValueError, match="groups"):
+        PaletteUNet(UNetConfig(base_channels=12, groups=8))
+
+
+def test_config_errors_name_the_fix():
+    with pytest.raises(ConfigError, match="multiple of 8"):
+        PaletteConfig(resolution=30).validate()
+    with pytest.raises(ConfigError, match="sampling.steps"):
+        tiny_config(**{"sampling.steps": 0}).validate()
+    with pytest.raises(ConfigError, match="Did you mean 'unet.base_channels'"):
+        tiny_config(**{"unet.base_channel": 4})
+    cfg = tiny_config(**{"unet.channel_mult": "1,2,2", "sampling.sampler": "ddpm"})
+    assert cfg.unet.channel_mult == (1, 2, 2) and PaletteConfig.from_dict(cfg.to_dict()) == cfg
+
+
+# ------------------------------------------------------------------------ data
+def line_dataset(path, n=12, horizon=20, seed=0):
+    """A recording of straight runs along the U maze's bottom corridor, the next goal at the run's end."""
+    g = torch.Generator().manual_seed(seed)
+    ends = torch.rand(n, generator=g) * 7 + 1.0
+    with TrajectoryRecorder(path, maze=U.name, seed=seed, horizon=horizon) as rec:
+        frac = torch.linspace(0, 1, horizon + 1)
+        pos = torch.stack([frac[None] * ends[:, None], torch.zeros(n, horizon + 1)], -1)
+        nxt = torch.stack([ends, torch.zeros(n)], -1)
+        rec.append(positions=pos, goals=nxt, next_goals=nxt, step=n * horizon)
+    return path
+
+
+def test_split_is_spread_and_disjoint():
+    train, held = split_episodes(100, 0.1)
+    assert len(held) == 10 and len(train) == 90 and not set(train.tolist()) & set(held.tolist())
+    assert held.min() < 20 and held.max() > 80
+    assert len(split_episodes(5, 0.0)[1]) == 0
+
+
+def test_training_batch_marks_next_goal_inside_mask(tmp_path):
+    data = load_trajectories(line_dataset(tmp_path / "d"))
+    palette = Palette(U, tiny_config(resolution=32))
+    x0, masks = training_batch(palette, data[:4], torch.Generator().manual_seed(0))
+    assert x0.shape == (4, 3, *palette.geometry.shape) and masks.shape == (4, 1, *palette.geometry.shape)
+    marker = x0.amax(1, keepdim=True) < -0.5
+    assert marker.any() and not (marker & ~masks).any()  # the whole marker is to be inpainted
+    # the mask is the shared mask function of the marker-free heatmap plus the marker's square
+    heat = draw_heatmap(data["positions"][:4], palette.geometry)
+    assert (non_white(heat)[:, None] <= masks).all()
+
+
+# ------------------------------------------------------------------------ training
+def test_tiny_model_overfits_and_inpaints_the_marker(tmp_path):
+    data = line_dataset(tmp_path / "d", n=4)
+    cfg = tiny_config(resolution=16, steps=1500, batch_size=4, lr=2e-3, warmup_steps=10, ema_decay=0.95,
+                      holdout_fraction=0.0, **{"mask.random_fraction": 0.0, "sampling.steps": 10,
+                                               "unet.base_channels": 16})
+    path = train_palette(cfg, data, tmp_path / "run", progress=False)
+    palette = load_palette(path, U)
+    episodes = load_trajectories(data)
+    heat = draw_heatmap(episodes["positions"], palette.geometry)
+    out = palette.propose(heat, k=4, generator=torch.Generator().manual_seed(0))
+    err = (out["goals"] - episodes["next_goal"][:, None]).norm(dim=-1)
+    assert out["valid"].all(), out["status"]
+    assert (err <= palette.geometry.pixel_size).all(), err  # within one pixel
+    log = (tmp_path / "run" / "train_log.csv").read_text().splitlines()
+    assert log[0] == "step,loss,lr,wall_time_s" and float(log[-1].split(",")[1]) < float(log[1].split(",")[1])
+
+
+def test_resume_equals_uninterrupted_and_refusals(tmp_path):
+    data = line_dataset(tmp_path / "d", n=6)
+    cfg = tiny_config(steps=60, batch_size=4, holdout_fraction=0.0)
+    full = load_palette(train_palette(cfg, data, tmp_path / "full", progress=False))
+    half = tiny_config(steps=60, batch_size=4, holdout_fraction=0.0)
+    half.steps = 50  # a run that "crashed" after its checkpoint at step 50 ...
+    train_palette(half, data, tmp_path / "half", progress=False)
+    (tmp_path / "half" / "config.json").write_text(json.dumps(cfg.to_dict()))
+    resumed = load_palette(train_palette(cfg, data, tmp_path / "half", resume=True, progress=False))
+    for a, b in zip(full.network.state_dict().values(), resumed.network.state_dict().values()):
+        torch.testing.assert_close(a, b)
+    rows = [r.split(",")[0] for r in (tmp_path / "half" / "train_log.csv").read_text().splitlines()[1:]]
+    assert rows == ["50", "60"]
+    before = (tmp_path / "full" / "palette.pt").read_bytes()
+    with pytest.raises(ConfigError, match="--resume .* --overwrite"):
+        train_palette(cfg, data, tmp_path / "full", progress=False)
+    with pytest.raises(ConfigError, match="different config"):
+        train_palette(tiny_config(steps=70), data, tmp_path / "full", resume=True, progress=False)
+    assert (tmp_path / "full" / "palette.pt").read_bytes() == before
+
+
+def test_checkpoint_refusals(tmp_path):
+    palette = Palette(U, tiny_config())
+    path = palette.save(tmp_path / "palette.pt")
+    with pytest.raises(PaletteCheckpointError, match="trained on PointUMaze, not on PointNMaze"):
+        load_palette(path, "PointNMaze")
+    with pytest.raises(PaletteCheckpointError, match="does not exist"):
+        load_palette(tmp_path / "missing.pt")
+    (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:500])
+    with pytest.raises(PaletteCheckpointError, match="truncated"):
+        load_palette(tmp_path / "cut.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(PaletteCheckpointError, match="not a Palette checkpoint"):
+        load_palette(tmp_path / "other.pt")
+
+
+def test_bf16_sampling_runs_and_keeps_known_pixels():
+    palette = Palette(U, tiny_config(resolution=32))
+    heat = draw_heatmap(torch.tensor([[[0.0, 0.0], [4.0, 0.0], [8.0, 0.0]]]), palette.geometry)
+    out = palette.propose(heat, k=3, generator=torch.Generator().manual_seed(0),
+                          sampling=SamplerConfig(steps=2, bf16=True))
+    assert out["images"].dtype == torch.float32 and out["goals"].shape == (1, 3, 2)
+    m = out["masks"][0].expand(3, 3, *palette.geometry.shape)
+    assert torch.equal(out["images"][0][~m], heat.expand(3, -1, -1, -1)[~m])
+    assert set(out["status"].flatten().tolist()) <= {int(s) for s in MarkerStatus}

@@ -1,0 +1,138 @@
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from pidcrl.agent import AIMConfig, SACConfig, make_aim, make_sac_agent
+from pidcrl.curricula import PIDCRL, AgentNetworks, PIDCRLConfig, make_curriculum
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.mazes import MAZES
+from pidcrl.overrides import ConfigError
+from pidcrl.palette import Palette, PaletteCheckpointError, PaletteConfig, ScheduleConfig, UNetConfig
+from pidcrl.transforms import PaletteInpainting, TrajectoryHeatmap
+from pidcrl.transforms.goal_selection import AverageSelection, twin_q_over_trajectory
+
+U = MAZES["PointUMaze"]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """An untrained tiny Palette model for the U maze (shapes, keys, plumbing; not quality)."""
+    cfg = PaletteConfig(resolution=16, unet=UNetConfig(base_channels=8, channel_mult=(1, 2), groups=4, attention_heads=2),
+                        schedule=ScheduleConfig(num_timesteps=10, beta_start=1e-2, beta_end=0.5))
+    cfg.sampling.steps = 2
+    return Palette(U, cfg).save(tmp_path_factory.mktemp("palette") / "palette.pt")
+
+
+def chain(checkpoint, k=3):
+    inpaint = PaletteInpainting(checkpoint, spec=U, k=k, seed=0)
+    return Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, AverageSelection(seed=0))
+
+
+# ------------------------------------------------------------------ PaletteInpainting
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_inpainting_on_env_with_check_env_specs(checkpoint, num_envs):
+    env = make_env(U, num_envs=num_envs, seed=0).append_transform(chain(checkpoint))
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert td["next", "candidate_goals"].shape == (num_envs, 3, 3, 2)
+    assert td["next", "candidate_valid"].shape == (num_envs, 3, 3)
+    assert td["next", "curriculum_goal"].shape == (num_envs, 3, 2)
+
+
+def test_inpainting_in_serial_env(checkpoint):
+    env = SerialEnv(2, lambda: make_env("PointUMaze").append_transform(chain(checkpoint, k=2)))
+    check_env_specs(env)
+    assert env.rollout(2)["candidate_status"].shape == (2, 1, 2, 2)
+    env.close()
+
+
+def test_inpainting_on_replay_buffer_writes_k_candidates_and_images(checkpoint):
+    inpaint = PaletteInpainting(checkpoint, k=4, images_key="inpainted", seed=1)
+    rb = ReplayBuffer(storage=LazyTensorStorage(8), batch_size=2)
+    rb.extend(make_env(U, num_envs=3, seed=0).rollout(20))
+    rb.append_transform(TrajectoryHeatmap(inpaint.geometry, in_key=("next", "achieved_goal")))
+    rb.append_transform(inpaint)
+    s = rb.sample()
+    H, W = inpaint.geometry.shape
+    assert s["candidate_goals"].shape == (2, 4, 2) and s["inpainted"].shape == (2, 4, 3, H, W)
+    # known (unmasked) pixels of the heatmap come out unchanged
+    assert ((s["inpainted"] - s["heatmap"][:, None]).abs().amax(2) == 0).float().mean() > 0.5
+
+
+def test_inpainting_refuses_mismatched_maze_and_geometry(checkpoint, tmp_path):
+    with pytest.raises(PaletteCheckpointError, match="trained on PointUMaze, not on PointSpiralMaze"):
+        PaletteInpainting(checkpoint, spec="PointSpiralMaze")
+    with pytest.raises(PaletteCheckpointError, match="does not exist"):
+        PaletteInpainting(tmp_path / "nothing.pt")
+    from pidcrl.geometry import PixelGeometry
+
+    wrong = TrajectoryHeatmap(PixelGeometry.from_maze(U, resolution=64))
+    env = make_env(U, seed=0).append_transform(Compose(wrong, PaletteInpainting(checkpoint, k=2)))
+    with pytest.raises(PaletteCheckpointError, match="PaletteInpainting.geometry"):
+        env.reset()
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        PaletteInpainting(checkpoint, k=0)
+
+
+# ------------------------------------------------------------------ PIDCRL curriculum
+def agent_networks():
+    env = make_env(U, num_envs=2, seed=0)
+    agent = make_sac_agent(env, U, SACConfig(hidden=(16, 16)))
+    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
+    return env, agent, AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
+
+
+@pytest.mark.parametrize("selector", ["average", "aim", "q", "aim_q"])
+def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
+    env, agent, nets = agent_networks()
+    cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=4, selector=selector), seed=0)
+    torch.testing.assert_close(cur.initial_goals(2), torch.tensor([U.goal] * 2))
+    episodes = env.rollout(30, agent.actor)
+    goals = cur.next_goals(episodes, nets)
+    assert goals.shape == (2, 2) and torch.isfinite(goals).all()
+    assert U.in_bounds(goals.double().numpy()).all()
+    td = cur.propose(episodes, nets)
+    assert td["candidate_goals"].shape == (2, 4, 2) and td["curriculum_goal"].shape == (2, 2)
+    # an invalid-only batch falls back to the episodes' own curriculum goal, and it is counted
+    assert cur.calls == 1 and cur.stats()["fallbacks"] == cur.fallbacks
+
+
+def test_pidcrl_every_n_keeps_goals_between_calls(checkpoint):
+    env, agent, nets = agent_networks()
+    cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average", every=3), seed=0)
+    episodes = env.rollout(10, agent.actor)
+    first = cur.next_goals(episodes, nets)
+    assert torch.equal(cur.next_goals(episodes, nets), first) and torch.equal(cur.next_goals(episodes, nets), first)
+    cur.next_goals(episodes, nets)
+    assert cur.calls == 2 and cur.batches == 4
+
+
+def test_twin_q_matches_sac_loss_q_values():
+    env, agent, nets = agent_networks()
+    episodes = env.rollout(5, agent.actor)
+    goals = torch.tensor([[[1.0, 2.0], [3.0, 4.0]]] * 2)
+    q = twin_q_over_trajectory(agent.loss, episodes, goals)
+    loss = agent.loss
+    expected = []
+    for j in range(2):
+        td = episodes.clone()
+        td["desired_goal"] = goals[:, j, None].expand(2, 5, 2)
+        per_net = []
+        for i in range(2):
+            with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
+                per_net.append(loss.qvalue_network(td.clone())["state_action_value"])
+        expected.append(torch.stack(per_net).mean(0)[..., 0].mean(-1))
+    torch.testing.assert_close(q, torch.stack(expected, -1))
+
+
+def test_pidcrl_config_errors(checkpoint):
+    with pytest.raises(ConfigError, match="unknown pidcrl.selector"):
+        PIDCRLConfig(selector="best").validate()
+    with pytest.raises(ConfigError, match="does not exist"):
+        PIDCRLConfig(checkpoint="/no/such/palette.pt").validate()
+    with pytest.raises(ConfigError, match="k >= 1"):
+        PIDCRLConfig(k=0).validate()
+    with pytest.raises(PaletteCheckpointError, match="ships no Palette checkpoint for PointSpiralMaze"):
+        make_curriculum("pidcrl", MAZES["PointSpiralMaze"], pidcrl=PIDCRLConfig())
