@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_maze, save_figure
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
@@ -113,21 +115,32 @@ def _summary(paths: Sequence[Path]) -> dict:
     columns = [c for c in map(read_csv_columns, paths) if c]
     final = [c["success_rate"][-1] for c in columns]
     wall = [c["wall_time_s"][-1] for c in columns]
-    return {"hits": hits, "reached": reached, "final": final, "wall": wall}
+    share = []  # fraction of the run's wall time spent in the curriculum (summary.json)
+    for p in paths:
+        summary = Path(p).parent / "summary.json"
+        if summary.is_file():
+            d = json.loads(summary.read_text())
+            if d.get("wall_time_s"):
+                share.append(d.get("curriculum_time_s", 0.0) / d["wall_time_s"])
+    return {"hits": hits, "reached": reached, "final": final, "wall": wall, "share": share}
 
 
 def write_report(groups: dict[str, str | Path], out: str | Path, *, title: str = "") -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
-    seeds per group; the distance to the goal at the end of the test episodes) and ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
-    there, as in the paper's Table I; final success; wall time). Returns ``report.md``'s path."""
+    seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
+    (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and
+    ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
+    there, as in the paper's Table I; final success; wall time; the share of it spent in the
+    curriculum). Returns ``report.md``'s path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = {label: find_runs(d) for label, d in groups.items()}
     plot_success_curves(runs, out / "success.png", title=title)
     plot_success_curves(runs, out / "final_distance.png", title=title, metric="final_distance")
     lines = [f"# {title or 'Report'}", "", "![success](success.png) ![final distance](final_distance.png)", "",
-             "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) |",
-             "|---|---|---|---|---|---|"]
+             "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) "
+             "| curriculum share of wall time |",
+             "|---|---|---|---|---|---|---|"]
     for label, paths in runs.items():
         s = _summary(paths)
         if s["reached"] and len(s["reached"]) == len(paths):
@@ -139,6 +152,18 @@ def write_report(groups: dict[str, str | Path], out: str | Path, *, title: str =
         per_seed = ", ".join("-" if h is None else f"{h:,.0f}" for h in s["hits"])
         final = f"{np.mean(s['final']):.2f}" if s["final"] else "-"
         wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
-        lines.append(f"| {label} | {len(paths)} | {steps} | {per_seed} | {final} | {wall} |")
+        share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"
+        lines.append(f"| {label} | {len(paths)} | {steps} | {per_seed} | {final} | {wall} | {share} |")
+    pictures = []
+    for label, paths in runs.items():  # the curriculum goals of each method's first seed (paper Fig. 5)
+        run = Path(paths[0]).parent if paths else None
+        if run is None or not (run / "curriculum.csv").is_file() or not (run / "config.json").is_file():
+            continue
+        spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
+        name = "goals_" + "".join(c if c.isalnum() else "_" for c in label) + ".png"
+        plot_curriculum_goals(run / "curriculum.csv", spec, out / name, title=f"{label}: curriculum goals ({run.name})")
+        pictures.append(f"![{label} curriculum goals]({name})")
+    if pictures:
+        lines += ["", "Curriculum goals over the run (first seed of each method):", ""] + pictures
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return out / "report.md"

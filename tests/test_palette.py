@@ -30,7 +30,8 @@ TINY_UNET = dict(base_channels=8, channel_mult=(1, 2), groups=4, attention_heads
 
 def tiny_config(**kw) -> PaletteConfig:
     cfg = PaletteConfig(resolution=16, unet=UNetConfig(**TINY_UNET), schedule=ScheduleConfig(num_timesteps=100, beta_start=1e-3, beta_end=0.2),
-                        num_threads=1, checkpoint_every=50)
+                        num_threads=1, checkpoint_every=50, bf16=False)  # fp32: the same on every CPU
+    cfg.sampling.bf16 = False
     return apply_overrides(cfg, [f"{k}={v}" for k, v in kw.items()])
 
 
@@ -118,7 +119,7 @@ def test_ddim_matches_diffusers_scheduler():
     x = torch.randn((2, 3, 8, 8), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     for t in sched.timesteps:
         x = sched.step(model(None, x, None, torch.full((2,), float(t), dtype=torch.float64)), t, x).prev_sample
-    torch.testing.assert_close(ours, x, atol=1e-8, rtol=1e-6)
+    torch.testing.assert_close(ours, x, atol=1e-6, rtol=1e-4)  # diffusers keeps its schedule in float32
 
 
 # ------------------------------------------------------------------------ loss and net
@@ -185,10 +186,12 @@ def test_split_is_spread_and_disjoint():
 def test_training_batch_marks_next_goal_inside_mask(tmp_path):
     data = load_trajectories(line_dataset(tmp_path / "d"))
     palette = Palette(U, tiny_config(resolution=32))
-    x0, masks = training_batch(palette, data[:4], torch.Generator().manual_seed(0))
+    palette.config.marker_weight = 5.0
+    x0, masks, weight = training_batch(palette, data[:4], torch.Generator().manual_seed(0))
     assert x0.shape == (4, 3, *palette.geometry.shape) and masks.shape == (4, 1, *palette.geometry.shape)
     marker = x0.amax(1, keepdim=True) < -0.5
     assert marker.any() and not (marker & ~masks).any()  # the whole marker is to be inpainted
+    assert (weight[marker] == 5.0).all() and weight.min() == 1.0
     # the mask is the shared mask function of the marker-free heatmap plus the marker's square
     heat = draw_heatmap(data["positions"][:4], palette.geometry)
     assert (non_white(heat)[:, None] <= masks).all()

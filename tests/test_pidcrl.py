@@ -21,7 +21,7 @@ def checkpoint(tmp_path_factory):
     """An untrained tiny Palette model for the U maze (shapes, keys, plumbing; not quality)."""
     cfg = PaletteConfig(resolution=16, unet=UNetConfig(base_channels=8, channel_mult=(1, 2), groups=4, attention_heads=2),
                         schedule=ScheduleConfig(num_timesteps=10, beta_start=1e-2, beta_end=0.5))
-    cfg.sampling.steps = 2
+    cfg.sampling.steps, cfg.sampling.bf16 = 2, False
     return Palette(U, cfg).save(tmp_path_factory.mktemp("palette") / "palette.pt")
 
 

@@ -83,7 +83,8 @@ def test_truncated_checkpoint_is_reported(tmp_path):
 
 TINY_PALETTE = ["steps=20", "resolution=16", "unet.base_channels=8", "unet.channel_mult=1,2", "unet.groups=4",
                 "unet.attention_heads=2", "batch_size=4", "schedule.num_timesteps=20", "schedule.beta_start=0.005",
-                "schedule.beta_end=0.4", "sampling.steps=2", "checkpoint_every=10", "num_threads=1"]
+                "schedule.beta_end=0.4", "sampling.steps=2", "checkpoint_every=10", "num_threads=1", "bf16=false",
+                "sampling.bf16=false"]
 
 
 def recipe_argv(phase, root, *extra):

@@ -108,6 +108,7 @@ def palette_loss(
     mask: Tensor,
     *,
     generator: torch.Generator | None = None,
+    weight: Tensor | None = None,
 ) -> Tensor:
     """Masked noise-prediction loss of one batch (random ``t`` and noise per image).
 
@@ -117,6 +118,8 @@ def palette_loss(
         x0: clean images ``[B, C, H, W]`` in ``[-1, 1]``.
         mask: bool ``[B, 1, H, W]``, ``True`` where the model inpaints.
         generator: source of ``t`` and the noise.
+        weight: optional per-pixel weights ``[B, 1, H, W]`` (``None``: 1); the loss is then the
+            weighted mean over the masked pixels.
 
     Returns:
         The scalar MSE of the predicted noise over the masked pixels.
@@ -126,8 +129,9 @@ def palette_loss(
     noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
     x_t = paste_known(schedule.q_sample(x0, t, noise), x0, mask)
     eps = model(conditioning(x0, mask), x_t, mask, t.to(x0.dtype)).float()
-    m = mask.expand_as(x0).to(eps.dtype)
-    return ((eps - noise) ** 2 * m).sum() / m.sum().clamp_min(1.0)
+    m = mask.to(eps.dtype) if weight is None else mask.to(eps.dtype) * weight.to(eps.dtype)
+    m = m.expand_as(x0)
+    return ((eps - noise) ** 2 * m).sum() / m.sum().clamp_min(1e-12)
 
 
 def _start(cond: Tensor, mask: Tensor, generator: torch.Generator | None) -> Tensor:

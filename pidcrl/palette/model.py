@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
 from pidcrl.palette.unet import PaletteUNet, UNetConfig
 
 __all__ = ["MaskConfig", "SamplerConfig", "PaletteConfig", "Palette", "load_palette", "PaletteCheckpointError",
-           "CHECKPOINT_FORMAT"]
+           "CHECKPOINT_FORMAT", "cpu_has_bf16", "use_bf16"]
 
 CHECKPOINT_FORMAT = "pidcrl-palette"
 CHECKPOINT_VERSION = 1
@@ -71,13 +72,14 @@ class SamplerConfig:
         sampler: ``"ddim"`` (deterministic, ``steps`` model calls) or ``"ddpm"`` (all ``T`` steps).
         steps: DDIM steps.
         clip_x0: clip the predicted clean image to ``[-1, 1]`` (DDIM recomputes the noise from it).
-        bf16: run the network under bf16 autocast (CPUs with AMX / AVX512-bf16).
+        bf16: run the network under bf16 autocast where the CPU supports bf16 natively
+            (:func:`cpu_has_bf16`; elsewhere fp32).
     """
 
     sampler: str = "ddim"
     steps: int = 4
     clip_x0: bool = True
-    bf16: bool = False
+    bf16: bool = True
 
 
 @dataclass
@@ -98,13 +100,18 @@ class PaletteConfig:
         warmup_steps: learning-rate warm-up.
         weight_decay: AdamW weight decay.
         grad_clip: gradient-norm clip (0: none).
+        marker_weight: loss weight of the pixels the goal marker covers (the rest of the mask
+            weighs 1). The marker is a few percent of the masked pixels but the only thing the
+            curriculum reads back; weighting it keeps the minimiser (the per-pixel conditional
+            mean of the noise) and gives its pixels more of the gradient.
         ema_decay: decay of the EMA weights used for sampling, with warm-up
             ``min(ema_decay, (1 + n) / (10 + n))``.
         holdout_fraction: last fraction of the recorded episodes kept out of training (evaluation).
         checkpoint_every: steps between resumable checkpoints.
         seed: seed of the data order, masks, noise and initial weights.
         num_threads: torch threads.
-        bf16: train under bf16 autocast (fp32 master weights).
+        bf16: train under bf16 autocast (fp32 master weights) where the CPU supports bf16
+            natively (:func:`cpu_has_bf16`).
     """
 
     resolution: int = 32
@@ -114,18 +121,19 @@ class PaletteConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
     sampling: SamplerConfig = field(default_factory=SamplerConfig)
-    steps: int = 4000
+    steps: int = 3000
     batch_size: int = 32
     lr: float = 3e-4
     warmup_steps: int = 100
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    marker_weight: float = 10.0
     ema_decay: float = 0.999
     holdout_fraction: float = 0.1
     checkpoint_every: int = 500
     seed: int = 0
     num_threads: int = 2
-    bf16: bool = False
+    bf16: bool = True
 
     def validate(self) -> "PaletteConfig":
         """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError`."""
@@ -145,6 +153,8 @@ class PaletteConfig:
         if not (self.lr > 0 and 0 <= self.ema_decay < 1 and 0 <= self.holdout_fraction < 1):
             raise ConfigError(f"need lr > 0, 0 <= ema_decay < 1 and 0 <= holdout_fraction < 1, got lr={self.lr}, "
                               f"ema_decay={self.ema_decay}, holdout_fraction={self.holdout_fraction}")
+        if not self.marker_weight > 0:
+            raise ConfigError(f"marker_weight must be positive, got {self.marker_weight}")
         if not (self.footprint > 0 and self.marker_size > 0):
             raise ConfigError("footprint and marker_size must be positive")
         _check_sampler(self.sampling, self.schedule.num_timesteps)
@@ -156,6 +166,22 @@ class PaletteConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PaletteConfig":
         return config_from_dict(cls, data)
+
+
+@functools.cache
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AMX or AVX512-BF16, read from ``/proc/cpuinfo``);
+    elsewhere bf16 autocast is emulated and slower than fp32."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def use_bf16(requested: bool) -> bool:
+    """bf16 autocast when requested and the CPU supports it."""
+    return bool(requested) and cpu_has_bf16()
 
 
 def _check_sampler(s: SamplerConfig, num_timesteps: int) -> None:
@@ -225,7 +251,7 @@ class Palette:
                              f"of {self.spec.name}; draw them with Palette.geometry")
         known = heatmaps[:, None].expand(B, k, 3, H, W).reshape(B * k, 3, H, W).float()
         m = masks.reshape(B * k, 1, H, W)
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if s.bf16 else contextlib.nullcontext()
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if use_bf16(s.bf16) else contextlib.nullcontext()
         with ctx:
             out = sample(self.network, self.schedule, known, m, sampler=s.sampler, steps=s.steps,
                          generator=generator, clip_x0=s.clip_x0)

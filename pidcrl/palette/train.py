@@ -33,7 +33,7 @@ from pidcrl.image import draw_goal, draw_heatmap
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import ConfigError
 from pidcrl.palette.diffusion import palette_loss
-from pidcrl.palette.model import Palette, PaletteConfig
+from pidcrl.palette.model import Palette, PaletteConfig, use_bf16
 
 __all__ = ["train_palette", "split_episodes", "training_batch"]
 
@@ -50,16 +50,19 @@ def split_episodes(num_episodes: int, holdout_fraction: float) -> tuple[Tensor, 
     return torch.nonzero(keep).flatten(), held
 
 
-def training_batch(palette: Palette, data: TensorDict, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-    """Images (episode's heatmap + next goal's marker) ``[B, 3, H, W]`` and their training masks
-    ``[B, 1, H, W]`` (the inference masks of the marker-free heatmap; plus the marker's square
-    with ``mask.mask_goal``) for a batch of recorded episodes ``data`` ``[B]``."""
+def training_batch(palette: Palette, data: TensorDict, generator: torch.Generator
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """Images (episode's heatmap + next goal's marker) ``[B, 3, H, W]``, their training masks
+    ``[B, 1, H, W]`` (the inference masks of the marker-free heatmap, plus the marker's square
+    with ``mask.mask_goal``) and the loss weights ``[B, 1, H, W]`` (``marker_weight`` on the
+    marker's pixels) for a batch of recorded episodes ``data`` ``[B]``."""
     cfg = palette.config
     heat = draw_heatmap(data["positions"], palette.geometry, footprint=cfg.footprint)
     goals = data["next_goal"]
     x0 = draw_goal(heat, goals, palette.geometry, size=cfg.marker_size)
     masks = palette.masks(heat, k=1, generator=generator, goals=goals if cfg.mask.mask_goal else None)[:, 0]
-    return x0, masks
+    weight = 1.0 + (cfg.marker_weight - 1.0) * (heat - x0).abs().amax(1, keepdim=True).clamp(0, 1)
+    return x0, masks, weight
 
 
 def _prepare(out: Path, cfg: PaletteConfig, *, resume: bool, overwrite: bool) -> dict | None:
@@ -139,6 +142,7 @@ def train_palette(
         rows = log_path.read_text().splitlines()
         log_path.write_text("\n".join([rows[0]] + [r for r in rows[1:] if int(r.split(",")[0]) <= step]) + "\n")
 
+    bf16 = use_bf16(cfg.bf16)
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.num_threads)
     bar = None
@@ -155,12 +159,13 @@ def train_palette(
                 if len(order) < cfg.batch_size:
                     order = torch.cat([order, train_idx[torch.randperm(len(train_idx), generator=gen)]])
                 idx, order = order[: cfg.batch_size], order[cfg.batch_size:]
-                x0, masks = training_batch(palette, dataset[idx], gen)
+                x0, masks, weight = training_batch(palette, dataset[idx], gen)
                 lr = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
                 for group in opt.param_groups:
                     group["lr"] = lr
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    loss = palette_loss(net, palette.schedule, x0, masks, generator=gen)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    loss = palette_loss(net, palette.schedule, x0, masks, generator=gen,
+                                        weight=None if cfg.marker_weight == 1.0 else weight)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"Palette loss is {loss.item()} at step {step}; the last good checkpoint "
                                              f"is {out / 'checkpoint.pt'} (try a lower lr)")
