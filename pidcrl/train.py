@@ -132,7 +132,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
 
         t0 = time.perf_counter()
         goals = data["desired_goal"][:, 0]
+        torch.set_num_threads(cfg.num_threads)  # PIDCRL's inpainting is a batch of k images: 2 threads help
         next_goals = curriculum.next_goals(data, networks)
+        torch.set_num_threads(1)
         goal_transform.set_goals(next_goals)
         curriculum_time += time.perf_counter() - t0
         _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]

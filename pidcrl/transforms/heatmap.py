@@ -33,7 +33,7 @@ from pidcrl.image import (
 )
 from pidcrl.mazes import MazeSpec
 
-__all__ = ["TrajectoryHeatmap", "PathMask", "MarkerRecovery"]
+__all__ = ["TrajectoryHeatmap", "PathMask", "MarkerRecovery", "StatelessTransform"]
 
 
 def _strip_next(key: NestedKey) -> NestedKey:
@@ -52,6 +52,24 @@ def _reset_mask(tensordict: TensorDictBase | None, batch_size: torch.Size, devic
     if reset.ndim > len(batch_size):
         reset = reset.flatten(len(batch_size), -1).any(-1)
     return reset.expand(batch_size)
+
+
+class StatelessTransform(Transform):
+    """Base of the transforms whose output depends on the current tensordict only: ``_call``
+    does the work, and it runs the same way on env steps, at reset and on a replay buffer."""
+
+    def _input(self, tensordict: TensorDictBase):
+        """``in_keys[0]`` of ``tensordict``; ``None`` when missing and ``missing_tolerance`` is set."""
+        value = tensordict.get(self.in_keys[0], None)
+        if value is None and not self.missing_tolerance:
+            raise KeyError(f"{type(self).__name__}: {self.in_keys[0]!r} not found in {tensordict}")
+        return value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
 
 
 class TrajectoryHeatmap(Transform):
@@ -251,7 +269,7 @@ class PathMask(Transform):
         return observation_spec
 
 
-class MarkerRecovery(Transform):
+class MarkerRecovery(StatelessTransform):
     """Goal coordinates read from the black marker of images (:func:`pidcrl.image.recover_markers`).
 
     Reads ``in_key`` ``[..., 3, H, W]`` and writes ``out_keys`` = (goals ``[..., 2]`` float32,
@@ -285,21 +303,13 @@ class MarkerRecovery(Transform):
         self.recover_kwargs = dict(recover_kwargs)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        images = next_tensordict.get(self.in_keys[0], None)
+        images = self._input(next_tensordict)
         if images is None:
-            if self.missing_tolerance:
-                return next_tensordict
-            raise KeyError(f"{self}: {self.in_keys[0]!r} not found in {next_tensordict}")
+            return next_tensordict
         goals, valid, status = recover_markers(images, self.geometry, self.spec, **self.recover_kwargs)
         for key, value in zip(self.out_keys, (goals, valid, status)):
             next_tensordict.set(key, value)
         return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         src = observation_spec[self.in_keys[0]]

@@ -8,16 +8,16 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs.transforms import Transform
 
 from pidcrl.image import MarkerStatus
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.palette.model import Palette, PaletteCheckpointError, SamplerConfig, load_palette
+from pidcrl.transforms.heatmap import StatelessTransform
 
 __all__ = ["PaletteInpainting"]
 
 
-class PaletteInpainting(Transform):
+class PaletteInpainting(StatelessTransform):
     """Heatmap (no goal marker) -> ``k`` masks -> ``k`` inpainted images in one batch -> ``k``
     candidate goals with validity flags (paper Algorithm 1, lines 9-12).
 
@@ -88,11 +88,9 @@ class PaletteInpainting(Transform):
         return {key: v.reshape(*batch, *v.shape[1:]) for key, v in out.items()}
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        heatmaps = next_tensordict.get(self.in_keys[0], None)
+        heatmaps = self._input(next_tensordict)  # (put a TrajectoryHeatmap before this transform)
         if heatmaps is None:
-            if self.missing_tolerance:
-                return next_tensordict
-            raise KeyError(f"{type(self).__name__}: {self.in_keys[0]!r} not found; put a TrajectoryHeatmap first")
+            return next_tensordict
         out = self._propose(heatmaps.to(torch.float32))
         g, v, s = self.out_keys[:3]
         next_tensordict.set(g, out["goals"])
@@ -101,12 +99,6 @@ class PaletteInpainting(Transform):
         if self.images_key is not None:
             next_tensordict.set(self.images_key, out["images"])
         return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         src = observation_spec[self.in_keys[0]]
