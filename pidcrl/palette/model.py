@@ -103,7 +103,9 @@ class PaletteConfig:
         marker_weight: loss weight of the pixels the goal marker covers (the rest of the mask
             weighs 1). The marker is a few percent of the masked pixels but the only thing the
             curriculum reads back; weighting it keeps the minimiser (the per-pixel conditional
-            mean of the noise) and gives its pixels more of the gradient.
+            mean of the noise) and gives its pixels more of the gradient. Measured on PointUMaze
+            (valid 4-step candidates): weight 1: 45 %, 3: 89 %, 5: 92 %, 10: 87 % (more
+            weight, fewer missing markers but more second ones).
         ema_decay: decay of the EMA weights used for sampling, with warm-up
             ``min(ema_decay, (1 + n) / (10 + n))``.
         holdout_fraction: last fraction of the recorded episodes kept out of training (evaluation).
@@ -127,7 +129,7 @@ class PaletteConfig:
     warmup_steps: int = 100
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    marker_weight: float = 10.0
+    marker_weight: float = 5.0
     ema_decay: float = 0.999
     holdout_fraction: float = 0.1
     checkpoint_every: int = 500
