@@ -51,9 +51,7 @@ def main() -> None:
     palette = load_palette(args.checkpoint)
     held = held_out_episodes(palette, args.data)
     sub = held[: args.ddpm_episodes]
-    from pidcrl.image import draw_heatmap
-
-    heat = draw_heatmap(held["positions"], palette.geometry, footprint=palette.config.footprint)
+    heat = palette.heatmaps(held["positions"])
     base = palette.config.sampling
     configs = [("ddpm", dataclasses.replace(base, sampler="ddpm", bf16=False))]
     for s in (int(v) for v in args.steps.split(",")):

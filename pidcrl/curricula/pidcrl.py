@@ -106,12 +106,7 @@ class PIDCRL(Curriculum):
         super().__init__(spec, seed=seed)
         self.config = cfg = (config or PIDCRLConfig()).validate()
         palette = load_palette(cfg.checkpoint or shipped_checkpoint(spec), spec)
-        sampling = None
-        if cfg.sampler or cfg.steps:
-            import dataclasses
-
-            base = palette.config.sampling
-            sampling = dataclasses.replace(base, sampler=cfg.sampler or base.sampler, steps=cfg.steps or base.steps)
+        sampling = palette.config.sampling.with_overrides(sampler=cfg.sampler, steps=cfg.steps)
         self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
                                          footprint=palette.config.footprint)
         self.inpainting = PaletteInpainting(palette, spec=spec, k=cfg.k, sampling=sampling, seed=seed)

@@ -134,16 +134,15 @@ def palette_loss(
     return ((eps - noise) ** 2 * m).sum() / m.sum().clamp_min(1e-12)
 
 
-def _start(cond: Tensor, mask: Tensor, generator: torch.Generator | None) -> Tensor:
-    noise = torch.randn(cond.shape, generator=generator, device=cond.device, dtype=cond.dtype)
-    return paste_known(noise, cond, mask)
-
-
-def _check(cond: Tensor, mask: Tensor) -> Tensor:
-    if cond.ndim != 4 or mask.ndim != 4 or mask.shape[1] != 1 or mask.shape[0] != cond.shape[0] \
-            or mask.shape[-2:] != cond.shape[-2:]:
-        raise ValueError(f"need cond [B, C, H, W] and mask [B, 1, H, W], got {tuple(cond.shape)} and {tuple(mask.shape)}")
-    return mask.to(torch.bool)
+def _begin(known: Tensor, mask: Tensor, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Checks the shapes and starts a sampler: ``(mask as bool, the model's conditioning image,
+    x_T = noise inside the mask and the known pixels outside it)``."""
+    if known.ndim != 4 or mask.ndim != 4 or mask.shape[1] != 1 or mask.shape[0] != known.shape[0] \
+            or mask.shape[-2:] != known.shape[-2:]:
+        raise ValueError(f"need cond [B, C, H, W] and mask [B, 1, H, W], got {tuple(known.shape)} and {tuple(mask.shape)}")
+    mask = mask.to(torch.bool)
+    noise = torch.randn(known.shape, generator=generator, device=known.device, dtype=known.dtype)
+    return mask, conditioning(known, mask), paste_known(noise, known, mask)
 
 
 @torch.no_grad()
@@ -169,9 +168,7 @@ def ddpm_sample(
     Returns:
         ``[B, C, H, W]``: the inpainted images (unmasked pixels equal to ``known``).
     """
-    mask = _check(known, mask)
-    cond = conditioning(known, mask)
-    x = _start(known, mask, generator)
+    mask, cond, x = _begin(known, mask, generator)
     betas = schedule.betas
     ac = schedule.alphas_cumprod
     for t in range(schedule.num_timesteps - 1, -1, -1):
@@ -226,9 +223,7 @@ def ddim_sample(
     Returns:
         ``[B, C, H, W]``: the inpainted images (unmasked pixels equal to ``known``).
     """
-    mask = _check(known, mask)
-    cond = conditioning(known, mask)
-    x = _start(known, mask, generator)
+    mask, cond, x = _begin(known, mask, generator)
     ts = ddim_timesteps(schedule.num_timesteps, steps)
     for i, t in enumerate(ts):
         t_prev = ts[i + 1] if i + 1 < len(ts) else -1

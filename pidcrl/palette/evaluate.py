@@ -22,15 +22,11 @@ import torch
 from tensordict import TensorDict
 
 from pidcrl.dataset import load_trajectories
-from pidcrl.image import MarkerStatus, draw_heatmap, to_uint8
+from pidcrl.image import MarkerStatus, to_uint8
 from pidcrl.palette.model import Palette, SamplerConfig, load_palette
 from pidcrl.palette.train import split_episodes
 
 __all__ = ["evaluate_palette", "save_palette_grid", "write_palette_eval", "held_out_episodes"]
-
-
-def _heatmaps(palette: Palette, episodes: TensorDict) -> torch.Tensor:
-    return draw_heatmap(episodes["positions"], palette.geometry, footprint=palette.config.footprint)
 
 
 def evaluate_palette(
@@ -50,7 +46,7 @@ def evaluate_palette(
         ``valid`` ``[N, k]``, ``status`` ``[N, k]``, ``target`` ``[N, 2]``.
     """
     gen = torch.Generator().manual_seed(seed)
-    heat = _heatmaps(palette, episodes)
+    heat = palette.heatmaps(episodes["positions"])
     target = episodes["next_goal"].float()
     goals, valid, status, times = [], [], [], []
     it = range(episodes.shape[0])
@@ -108,7 +104,7 @@ def save_palette_grid(
     from pidcrl.plotting import plot_maze, save_figure
 
     gen = torch.Generator().manual_seed(seed)
-    heat = _heatmaps(palette, episodes)
+    heat = palette.heatmaps(episodes["positions"])
     n = episodes.shape[0]
     fig, axes = plt.subplots(n, k + 3, figsize=(1.3 * (k + 3), 1.4 * n), squeeze=False)
     for i in range(n):
@@ -158,15 +154,13 @@ def write_palette_eval(
     seed: int = 0,
 ) -> Path:
     """``pidcrl palette eval``: ``metrics.json``, ``metrics.md`` and ``grid.png`` in ``out``."""
-    import dataclasses
     import json
 
     palette = load_palette(checkpoint)
     held = held_out_episodes(palette, data)
     if episodes is not None:
         held = held[: int(episodes)]
-    base = palette.config.sampling
-    sampling = dataclasses.replace(base, sampler=sampler or base.sampler, steps=steps or base.steps)
+    sampling = palette.config.sampling.with_overrides(sampler=sampler, steps=steps)
     metrics, _ = evaluate_palette(palette, held, k=k, sampling=sampling, seed=seed, progress=True)
     metrics["sampler"] = sampling.sampler
     metrics["steps"] = sampling.steps if sampling.sampler == "ddim" else palette.schedule.num_timesteps

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.geometry import PixelGeometry
-from pidcrl.image import MARKER_SIZE, make_masks, recover_markers
+from pidcrl.image import MARKER_SIZE, draw_heatmap, make_masks, recover_markers
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.overrides import ConfigError, config_from_dict
 from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
@@ -80,6 +80,10 @@ class SamplerConfig:
     steps: int = 4
     clip_x0: bool = True
     bf16: bool = True
+
+    def with_overrides(self, *, sampler: str | None = None, steps: int | None = None) -> "SamplerConfig":
+        """A copy with ``sampler`` and ``steps`` replaced where given (empty / 0 / ``None``: kept)."""
+        return dataclasses.replace(self, sampler=sampler or self.sampler, steps=steps or self.steps)
 
 
 @dataclass
@@ -226,6 +230,11 @@ class Palette:
         return max(1, int(0.25 * (self.config.marker_size / self.geometry.pixel_size) ** 2))
 
     # --------------------------------------------------------------- images
+    def heatmaps(self, positions: Tensor) -> Tensor:
+        """Marker-free heatmaps ``[..., 3, H, W]`` of trajectories ``[..., T, 2]`` in this model's
+        geometry and footprint (what it was trained on and inpaints)."""
+        return draw_heatmap(positions, self.geometry, footprint=self.config.footprint)
+
     def masks(self, heatmaps: Tensor, *, k: int, generator: torch.Generator, goals: Tensor | None = None) -> Tensor:
         """``k`` masks per heatmap ``[B, 3, H, W]`` -> bool ``[B, k, 1, H, W]`` (the config's settings)."""
         m = self.config.mask

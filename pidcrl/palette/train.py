@@ -29,7 +29,7 @@ from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.dataset import load_trajectories
-from pidcrl.image import draw_goal, draw_heatmap
+from pidcrl.image import draw_goal
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import ConfigError
 from pidcrl.palette.diffusion import palette_loss
@@ -57,7 +57,7 @@ def training_batch(palette: Palette, data: TensorDict, generator: torch.Generato
     with ``mask.mask_goal``) and the loss weights ``[B, 1, H, W]`` (``marker_weight`` on the
     marker's pixels) for a batch of recorded episodes ``data`` ``[B]``."""
     cfg = palette.config
-    heat = draw_heatmap(data["positions"], palette.geometry, footprint=cfg.footprint)
+    heat = palette.heatmaps(data["positions"])
     goals = data["next_goal"]
     x0 = draw_goal(heat, goals, palette.geometry, size=cfg.marker_size)
     masks = palette.masks(heat, k=1, generator=generator, goals=goals if cfg.mask.mask_goal else None)[:, 0]

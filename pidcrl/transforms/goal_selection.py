@@ -66,10 +66,14 @@ class GoalSelection(Transform, abc.ABC):
         self.seed = torch.Generator().seed() if seed is None else int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
 
+    #: where the selection probabilities ``[..., k]`` are written (``None``: a selector without them)
+    probs_key: NestedKey | None = None
+
     @abc.abstractmethod
-    def choose(self, tensordict: TensorDictBase, goals: Tensor, valid: Tensor) -> Tensor:
-        """Goals ``[B, 2]`` from candidates ``[B, k, 2]`` of which ``valid`` ``[B, k]`` (each row has
-        at least one valid candidate); ``tensordict`` is flattened to ``[B]``."""
+    def choose(self, tensordict: TensorDictBase, goals: Tensor, valid: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Goals ``[B, 2]`` and selection probabilities ``[B, k]`` (or ``None``) from candidates
+        ``[B, k, 2]`` of which ``valid`` ``[B, k]`` (each row has at least one valid candidate);
+        ``tensordict`` is flattened to ``[B]``."""
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         goals = tensordict.get(self.in_keys[0])
@@ -79,16 +83,20 @@ class GoalSelection(Transform, abc.ABC):
         g, v = goals.reshape(-1, *goals.shape[-2:]), valid.reshape(-1, valid.shape[-1])
         has = v.any(-1)
         fallback = flat.get(self.fallback_key).reshape(-1, 2).to(g.dtype)
-        chosen = fallback.clone()
+        chosen, probs = fallback.clone(), torch.zeros(v.shape)
         if has.any():
             # rows without a valid candidate get a dummy one so that every selector sees >= 1 valid
             v_safe = v | ~has[:, None]
             g_safe = torch.where(v_safe[..., None] & v[..., None], g, fallback[:, None])
-            chosen = torch.where(has[:, None], self.choose(flat, g_safe.nan_to_num(0.0), v_safe), fallback)
-        self._has = has
+            picked, p = self.choose(flat, g_safe.nan_to_num(0.0), v_safe)
+            chosen = torch.where(has[:, None], picked, fallback)
+            if p is not None:
+                probs = torch.where(has[:, None], p, 0.0)
         self.fallbacks += int((~has).sum())
         tensordict.set(self.out_keys[0], chosen.reshape(*batch, 2))
         tensordict.set(self.out_keys[1], (~has).reshape(batch))
+        if self.probs_key is not None:
+            tensordict.set(self.probs_key, probs.reshape(valid.shape))
         return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -102,6 +110,8 @@ class GoalSelection(Transform, abc.ABC):
         batch, dev = src.shape[:-1], src.device
         observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, 2), dtype=torch.float32, device=dev)
         observation_spec[self.out_keys[1]] = Binary(shape=batch, dtype=torch.bool, device=dev)
+        if self.probs_key is not None:
+            observation_spec[self.probs_key] = Unbounded(shape=src.shape, dtype=torch.float32, device=dev)
         return observation_spec
 
 
@@ -110,7 +120,7 @@ class AverageSelection(GoalSelection):
 
     def choose(self, tensordict, goals, valid):
         w = valid.to(goals.dtype)[..., None]
-        return (goals * w).sum(-2) / w.sum(-2)
+        return (goals * w).sum(-2) / w.sum(-2), None
 
 
 class ScoreSelection(GoalSelection):
@@ -127,9 +137,9 @@ class ScoreSelection(GoalSelection):
         if not temperature >= 0:
             raise ValueError(f"temperature must be >= 0, got {temperature!r}")
         super().__init__(**kwargs)
+        self.probs_key = probs_key
         self.out_keys = self.out_keys + [probs_key]
         self.temperature = float(temperature)
-        self._probs: Tensor | None = None
 
     @abc.abstractmethod
     def scores(self, tensordict: TensorDictBase, goals: Tensor) -> Tensor:
@@ -144,25 +154,7 @@ class ScoreSelection(GoalSelection):
             probs = torch.softmax(s / self.temperature, dim=-1)
         probs = torch.where(valid, probs, 0.0)
         idx = torch.multinomial(probs, 1, generator=self.generator)[:, 0]
-        self._probs = probs
-        return goals[torch.arange(goals.shape[0]), idx]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self._probs = None
-        out = super().forward(tensordict)
-        valid = tensordict.get(self.in_keys[1])
-        if self._probs is None:  # no row had a valid candidate
-            probs = torch.zeros(valid.shape)
-        else:
-            probs = torch.where(self._has[:, None], self._probs, 0.0).reshape(valid.shape)
-        out.set(self.out_keys[2], probs)
-        return out
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec = super().transform_observation_spec(observation_spec)
-        src = observation_spec[self.in_keys[1]]
-        observation_spec[self.out_keys[2]] = Unbounded(shape=src.shape, dtype=torch.float32, device=src.device)
-        return observation_spec
+        return goals[torch.arange(goals.shape[0]), idx], probs
 
 
 def _aim_scores(aim_loss, start: Tensor, goals: Tensor) -> Tensor:
