@@ -30,8 +30,23 @@ __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_rep
 class SACConfig:
     """SAC settings. Defaults are the reference's (``shared/reference.md`` section 6), except the
     compact networks (2 x 256 instead of 3 x 512) and batch (256 instead of 512) that fit a
-    2-core CPU (see ``docs/benchmarks.md``). The temperature follows the reference agent's: it
-    starts at 0.3 and moves slowly (``alpha_lr``) inside ``[min_alpha, max_alpha]``."""
+    2-core CPU (see ``docs/benchmarks.md``).
+
+    The temperature follows the reference agent's: it starts at 0.3 and, with
+    ``alpha_update="sgd"`` (the reference's "custom alpha update"), takes a plain gradient step
+    on alpha itself, ``alpha -= alpha_lr * (entropy - target_entropy)``, clipped to
+    ``[min_alpha, max_alpha]``. With the entropy about 2.7 nats above its target this lowers
+    alpha by about 3e-5 per actor update, so alpha reaches ``min_alpha`` after about 20k env
+    steps. ``alpha_update="adam"`` is torchrl's ``SACLoss`` temperature loss under Adam on
+    log-alpha (at ``alpha_lr`` 1e-5 alpha only fell from 0.30 to 0.21 in 80k steps, and the
+    greedy policy stood still short of the goal: ``docs/benchmarks.md`` section 3b).
+
+    ``terminal_on_success`` (the reference's ``done_on_success`` with
+    ``consider_done_true_in_critic``): a transition that ends within the success distance of
+    its goal, recomputed after HER relabelling, does not bootstrap. The AIM reward is negative
+    everywhere, so ending the episode at the goal is what makes reaching it worth more than
+    hovering beside it.
+    """
 
     hidden: tuple[int, ...] = (256, 256)
     batch_size: int = 256
@@ -50,6 +65,8 @@ class SACConfig:
     init_random_frames: int = 2000
     buffer_size: int = 500_000
     her_ratio: float = 0.8
+    alpha_update: str = "sgd"
+    terminal_on_success: bool = True
 
 
 @dataclass
@@ -116,13 +133,24 @@ class SACAgent:
             return {"loss_qvalue": loss_q.detach()}
         losses = self.loss(batch)
         self.optim_actor.zero_grad(set_to_none=True)
-        self.optim_alpha.zero_grad(set_to_none=True)
-        (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
+        if self.config.alpha_update == "adam":
+            self.optim_alpha.zero_grad(set_to_none=True)
+            (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
+            self.optim_alpha.step()
+        else:
+            (losses["loss_qvalue"] + losses["loss_actor"]).backward()
+            self._sgd_alpha_step(losses["entropy"])
         self.optim_critic.step()
         self.optim_actor.step()
-        self.optim_alpha.step()
         self.target_updater.step()
         return {k: losses[k].detach() for k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
+
+    @torch.no_grad()
+    def _sgd_alpha_step(self, entropy: torch.Tensor) -> None:
+        """The reference's temperature step: plain gradient descent on alpha (not log-alpha)."""
+        cfg = self.config
+        alpha = self.loss.log_alpha.exp() - cfg.alpha_lr * (entropy - cfg.target_entropy)
+        self.loss.log_alpha.copy_(alpha.clamp(cfg.min_alpha, cfg.max_alpha).log())
 
 
 def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:

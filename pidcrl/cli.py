@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -26,6 +27,9 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set agent.batch_size=128 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="replace a run already in the output directory")
+    p.add_argument("--resume", nargs="?", const=True, default=None, metavar="RUN_DIR",
+                   help="continue an interrupted run from its last checkpoint: the one in RUN_DIR (its "
+                   "config.json is used; only --steps may change it), or in --out when no RUN_DIR is given")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -35,6 +39,14 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
     overrides = list(args.overrides)
     if args.steps is not None:
         overrides.append(f"total_steps={args.steps}")
+    if isinstance(args.resume, (str, Path)):  # --resume RUN_DIR: that run's own config
+        run_dir = Path(args.resume)
+        if not (run_dir / "config.json").is_file():
+            raise ConfigError(f"{run_dir} holds no run to resume (no config.json); check the path")
+        cfg = apply_overrides(TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())), overrides)
+        out = train(cfg.validate(), run_dir, resume=True, progress=not args.no_progress)
+        print(f"wrote {out}")
+        return [out]
     seeds = args.seed or [base.seed]
     outputs = []
     for seed in seeds:
@@ -43,7 +55,8 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
             run_dir = default_run_dir(cfg)
         else:
             run_dir = args.out / f"seed{seed}" if len(seeds) > 1 else args.out
-        outputs.append(train(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
+        outputs.append(train(cfg, run_dir, overwrite=args.overwrite, resume=bool(args.resume),
+                             progress=not args.no_progress))
         print(f"wrote {outputs[-1]}")
     return outputs
 

@@ -84,6 +84,8 @@ class TrainConfig:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
         if self.random_walk < 0 or self.random_walk_every <= 0:
             raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
+        if self.agent.alpha_update not in ("sgd", "adam"):
+            raise ConfigError(f"agent.alpha_update must be 'sgd' or 'adam', got {self.agent.alpha_update!r}")
         if not 0.0 <= self.agent.her_ratio <= 1.0:
             raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.agent.her_ratio}")
         if self.agent.utd_ratio <= 0:

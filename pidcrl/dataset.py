@@ -72,6 +72,17 @@ class TrajectoryRecorder:
             self._file.seek(0, os.SEEK_END)
         self.num_episodes = self._file.tell() // self.dtype.itemsize
 
+    def truncate_after(self, step: int) -> None:
+        """Drops the episodes recorded after env step ``step`` (used when a run resumes from the
+        checkpoint at ``step``, so the dataset holds no episode twice)."""
+        self._file.flush()
+        raw = np.fromfile(self.path / "episodes.bin", dtype=self.dtype, count=self.num_episodes)
+        keep = int(np.searchsorted(raw["step"], step, side="right"))
+        if keep < self.num_episodes:
+            self._file.truncate(keep * self.dtype.itemsize)
+            self._file.seek(0, os.SEEK_END)
+            self.num_episodes = keep
+
     def append(self, *, positions: torch.Tensor, goals: torch.Tensor, next_goals: torch.Tensor, step: int) -> None:
         """Appends a batch of episodes: positions ``[B, horizon + 1, 2]``, their curriculum goals
         ``[B, 2]`` and the next episodes' goals ``[B, 2]``; ``step`` is the env step at their end."""

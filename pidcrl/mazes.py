@@ -87,6 +87,9 @@ class MazeSpec:
                 raise ValueError(f"maze {self.name!r}: {what} {pt} is not in free space; fix the maze map or the {what}")
         if self.horizon <= 0:
             raise ValueError(f"maze {self.name!r}: horizon must be positive, got {self.horizon}")
+        if not self.distance_threshold > 0:
+            raise ValueError(f"maze {self.name!r}: distance_threshold (the success radius kappa) must be positive, "
+                             f"got {self.distance_threshold}; the reference uses 0.5")
 
     # ------------------------------------------------------------------ grid
     @property

@@ -9,8 +9,10 @@ Phases, each writing under one root folder (default ``runs/<maze>``)::
     none      no curriculum                                -> <root>/none/seed<n>
     report    curves, steps-to-success table, goal picture -> <root>/report
     pipeline  teacher -> palette -> pidcrl -> report, skipping each phase whose output exists
+              and resuming an interrupted one from its last checkpoint
 
-A single phase refuses to replace an existing run unless ``--overwrite`` is given.
+A single phase refuses to replace an existing run unless ``--overwrite`` is given; ``--resume``
+continues interrupted runs from their last checkpoint.
 """
 
 from __future__ import annotations
@@ -70,6 +72,8 @@ def _parser(description: str | None) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="Palette checkpoint for the pidcrl phase (default: the palette "
                    "phase's, else the one shipped with pidcrl)")
     p.add_argument("--overwrite", action="store_true", help="replace runs already in the output folders")
+    p.add_argument("--resume", action="store_true", help="continue interrupted RL runs from their last checkpoint "
+                   "(runs without one start afresh; `pipeline` always does this)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return p
 
@@ -87,7 +91,11 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str, *,
             print(f"skip {run_dir} (done)")
             out.append(run_dir / "eval.csv")
             continue
-        out.append(train(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
+        resume = ((args.resume or skip_existing) and not args.overwrite
+                  and any((run_dir / n).exists() for n in ("checkpoint.pt", "checkpoint.prev.pt")))
+        if resume:
+            print(f"resume {run_dir}")
+        out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
         print(f"wrote {out[-1]}")
     return out
 

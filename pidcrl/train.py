@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import random
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +25,7 @@ from torchrl.collectors import Collector
 from torchrl.record.loggers import get_logger
 
 from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
-from pidcrl.checkpoint import save_checkpoint
+from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
@@ -32,7 +35,8 @@ from pidcrl.mazes import get_maze
 from pidcrl.report import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
-__all__ = ["train", "prepare_run_dir", "sample_batches", "STORED_KEYS", "EVAL_COLUMNS"]
+__all__ = ["train", "prepare_run_dir", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
+           "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
 STORED_KEYS = [
@@ -40,6 +44,7 @@ STORED_KEYS = [
     ("next", "observation"), ("next", "achieved_goal"), ("next", "desired_goal"), ("next", "reward"),
     ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
 ]
+CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
@@ -53,6 +58,15 @@ def sample_batches(buffer, n: int, batch_size: int):
     return big[torch.randperm(len(big))].split(batch_size)
 
 
+def mark_success_terminal(batch, threshold: float) -> None:
+    """Marks transitions that end within ``threshold`` of their (possibly relabelled) goal as
+    terminal, in place: SAC's target then does not bootstrap past them (the reference's
+    ``done_on_success``). The env's own ``terminated`` flag would be stale after relabelling."""
+    success = (batch["next", "achieved_goal"] - batch["next", "desired_goal"]).norm(dim=-1, keepdim=True) <= threshold
+    batch.set_(("next", "terminated"), success)
+    batch.set_(("next", "done"), success | batch["next", "truncated"])
+
+
 def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
     """Creates ``run_dir`` and writes ``config.json``.
 
@@ -61,26 +75,55 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
     """
     run_dir = Path(run_dir)
     if (run_dir / "config.json").exists() and not overwrite:
-        raise ConfigError(f"{run_dir} already holds a run; choose another output directory or pass --overwrite")
+        raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
+                          "continue it or --overwrite to replace it")
     run_dir.mkdir(parents=True, exist_ok=True)
     if overwrite:
-        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "summary.json", "success.png", "curriculum.png"):
+        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "checkpoint.prev.pt", "summary.json",
+                     "success.png", "curriculum.png"):
             (run_dir / name).unlink(missing_ok=True)
         shutil.rmtree(run_dir / "dataset", ignore_errors=True)
+        shutil.rmtree(run_dir / "logs", ignore_errors=True)
     cfg.save(run_dir / "config.json")
     return run_dir
 
 
-def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, progress: bool = True) -> Path:
+class TrainingDivergedError(RuntimeError):
+    """A non-finite loss or Q-value: the run stops and its last good checkpoint is kept."""
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, resume: bool = False,
+          progress: bool = True) -> Path:
     """Trains one agent and writes into ``run_dir``: ``config.json``, ``eval.csv`` (the success
     curve), ``curriculum.csv`` (every episode's goal), ``success.png``, ``curriculum.png`` (the
     goals on the maze), ``summary.json``, torchrl logs, ``checkpoint.pt`` and, with
-    ``cfg.record``, the trajectory dataset ``dataset/``. Returns the path of ``eval.csv``."""
+    ``cfg.record``, the trajectory dataset ``dataset/``. Returns the path of ``eval.csv``.
+
+    Every ``cfg.checkpoint_every`` steps (and at the end) the whole state is written atomically
+    to ``checkpoint.pt``, the one before kept as ``checkpoint.prev.pt``: networks, optimisers,
+    temperature, AIM, both replay buffers, curriculum, every random generator, counters.
+    ``resume=True`` continues the run in ``run_dir`` from it: rows the CSV files and the dataset
+    got after that checkpoint are dropped, so the resumed curve equals an uninterrupted one
+    (tested bit for bit). ``cfg`` must equal the run's ``config.json`` except ``total_steps``.
+
+    Raises:
+        ConfigError: for a bad config, or a ``run_dir`` that holds another run (without
+            ``overwrite``/``resume``).
+        CheckpointError: ``resume`` without a readable checkpoint.
+        TrainingDivergedError: a non-finite loss or Q-value (the last checkpoint is kept).
+    """
     cfg.validate()
-    run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
+    run_dir = Path(run_dir)
+    if resume:
+        state = load_run_checkpoint(run_dir, cfg)
+        cfg.save(run_dir / "config.json")
+    else:
+        state = None
+        run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
     spec = get_maze(cfg.maze)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
     torch.set_num_threads(1)
     # Adam's second moments and small gradients drift into denormal floats, which the CPU
     # handles in slow microcode: flushing them to zero measured ~8% more updates/s.
@@ -97,8 +140,20 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
                                     seed=cfg.seed)
     goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
     env.append_transform(goal_transform)
-    recorder = (TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
-                if cfg.record else None)
+    parts = _RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, aim_buffer=aim_buffer,
+                      curriculum=curriculum, goal_transform=goal_transform, env=env, eval_env=eval_env)
+
+    collected = state["step"] if state else 0
+    eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
+    if state:
+        _truncate_after(run_dir, collected)
+    else:
+        _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
+        _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
+    recorder = None
+    if cfg.record:
+        recorder = TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
+        recorder.truncate_after(collected)
 
     # One batch = one episode of every copy, and every batch starts with a reset, so the goals
     # the curriculum picks after a batch are the goals of the next one.
@@ -107,23 +162,26 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         env,
         agent.actor,
         frames_per_batch=frames_per_batch,
-        total_frames=cfg.total_steps,
-        init_random_frames=cfg.agent.init_random_frames,
+        total_frames=max(cfg.total_steps - collected, frames_per_batch),
+        init_random_frames=max(cfg.agent.init_random_frames - collected, 0),
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
     )
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
-    eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
-    _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
-    _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
-    curriculum_time = 0.0
+    counters = {"next_eval": cfg.eval_every, "next_aim": cfg.aim.every_frames, "curriculum_time": 0.0,
+                "elapsed": 0.0, "last_success": float("nan")}
+    if state:
+        # after every constructor has drawn its random numbers: the generators continue
+        # exactly where the checkpointed run left them
+        parts.load_state_dict(state)
+        counters.update(state["counters"])
+    next_ckpt = (collected // cfg.checkpoint_every + 1) * cfg.checkpoint_every if cfg.checkpoint_every else None
 
-    collected, next_eval, next_aim = 0, cfg.eval_every, cfg.aim.every_frames
-    next_ckpt = cfg.checkpoint_every or None
-    start = time.perf_counter()
-    bar = tqdm(total=cfg.total_steps, disable=not progress, unit="step", desc=f"{spec.name} seed {cfg.seed}")
-    last_success = float("nan")
-    for data in collector:
+    saved_step = collected if state else -1
+    start = time.perf_counter() - counters["elapsed"]
+    bar = tqdm(total=cfg.total_steps, initial=collected, disable=not progress, unit="step",
+               desc=f"{spec.name} seed {cfg.seed}")
+    for data in (collector if collected < cfg.total_steps else ()):
         episodes = data.select(*STORED_KEYS).reshape(-1)  # env-major: whole episodes, in order
         replay.extend(episodes)
         aim_buffer.extend(episodes)
@@ -136,15 +194,15 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
         next_goals = curriculum.next_goals(data, networks)
         torch.set_num_threads(1)
         goal_transform.set_goals(next_goals)
-        curriculum_time += time.perf_counter() - t0
+        counters["curriculum_time"] += time.perf_counter() - t0
         _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
                                  for i, (g, ok) in enumerate(zip(goals, episode_success))))
         if recorder is not None:
             recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
 
-        if collected >= next_aim:
-            next_aim += cfg.aim.every_frames
-            _train_aim(aim_loss, aim_optim, aim_buffer, cfg)
+        if collected >= counters["next_aim"]:
+            counters["next_aim"] += cfg.aim.every_frames
+            _train_aim(aim_loss, aim_optim, aim_buffer, cfg, run_dir, collected)
 
         if collected >= cfg.agent.init_random_frames:
             torch.set_num_threads(cfg.num_threads)
@@ -152,41 +210,177 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, pro
             for batch in sample_batches(replay, int(data.numel() * cfg.agent.utd_ratio), cfg.agent.batch_size):
                 # one goal per transition: a random-walk switch must not leak into the bootstrap
                 batch.set_(("next", "desired_goal"), batch["desired_goal"])
+                if cfg.agent.terminal_on_success:
+                    mark_success_terminal(batch, spec.distance_threshold)
                 metrics.update(agent.update(aim_loss.reward(batch)))
+            _check_finite(metrics, run_dir, collected)
             for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)
             torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
 
-        while collected >= next_eval:
+        while collected >= counters["next_eval"]:
             result = evaluate(eval_env, agent.actor, max_steps=spec.horizon)
-            last_success = result["success_rate"]
-            row = {"step": next_eval, **result, "train_success": episode_success.float().mean().item(),
+            counters["last_success"] = result["success_rate"]
+            row = {"step": counters["next_eval"], **result, "train_success": episode_success.float().mean().item(),
                    "wall_time_s": round(time.perf_counter() - start, 3)}
             _write_rows(eval_path, [[row[c] for c in EVAL_COLUMNS]])
             for key in ("success_rate", "final_distance"):
-                logger.log_scalar(f"eval/{key}", result[key], step=next_eval)
-            next_eval += cfg.eval_every
+                logger.log_scalar(f"eval/{key}", result[key], step=counters["next_eval"])
+            counters["next_eval"] += cfg.eval_every
 
         if next_ckpt is not None and collected >= next_ckpt:
             next_ckpt += cfg.checkpoint_every
-            _save(run_dir, cfg, agent, aim_loss, curriculum, collected)
-        elapsed = time.perf_counter() - start
+            counters["elapsed"] = time.perf_counter() - start
+            _save(run_dir, cfg, parts, collected, counters)
+            saved_step = collected
         bar.update(data.numel())
-        bar.set_postfix(success=f"{last_success:.2f}", fps=f"{collected / elapsed:.0f}")
+        bar.set_postfix(success=f"{counters['last_success']:.2f}", fps=f"{collected / (time.perf_counter() - start):.0f}")
     bar.close()
     collector.shutdown()
     if recorder is not None:
         recorder.close()
-    _save(run_dir, cfg, agent, aim_loss, curriculum, collected)
+    counters["elapsed"] = time.perf_counter() - start
+    if saved_step != collected:
+        _save(run_dir, cfg, parts, collected, counters)
     (run_dir / "summary.json").write_text(json.dumps(
-        {"steps": collected, "wall_time_s": round(time.perf_counter() - start, 3),
-         "curriculum_time_s": round(curriculum_time, 3),
+        {"steps": collected, "wall_time_s": round(counters["elapsed"], 3),
+         "curriculum_time_s": round(counters["curriculum_time"], 3),
          **({"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {})}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
     plot_curriculum_goals(goals_path, spec, run_dir / "curriculum.png",
                           title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
     return eval_path
+
+
+class _RunParts:
+    """The stateful pieces of a run, saved and restored together."""
+
+    def __init__(self, **parts):
+        self.__dict__.update(parts)
+
+    def state_dict(self) -> dict:
+        agent = self.agent
+        return {
+            "sac_loss": agent.loss.state_dict(),
+            "optim_actor": agent.optim_actor.state_dict(),
+            "optim_critic": agent.optim_critic.state_dict(),
+            "optim_alpha": agent.optim_alpha.state_dict(),
+            "num_updates": agent.num_updates,
+            "aim_loss": self.aim_loss.state_dict(),
+            "aim_optim": self.aim_optim.state_dict(),
+            "replay": _buffer_state(self.replay),
+            "aim_buffer": _buffer_state(self.aim_buffer),
+            "curriculum": self.curriculum.state_dict(),
+            "goal_transform": {"goals": self.goal_transform.goals.clone(),
+                               "generator": self.goal_transform.generator.get_state()},
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+                    "env": _env_rng(self.env).bit_generator.state,
+                    "eval_env": _env_rng(self.eval_env).bit_generator.state},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        agent = self.agent
+        agent.loss.load_state_dict(state["sac_loss"])
+        agent.optim_actor.load_state_dict(state["optim_actor"])
+        agent.optim_critic.load_state_dict(state["optim_critic"])
+        agent.optim_alpha.load_state_dict(state["optim_alpha"])
+        agent.num_updates = state["num_updates"]
+        self.aim_loss.load_state_dict(state["aim_loss"])
+        self.aim_optim.load_state_dict(state["aim_optim"])
+        _load_buffer_state(self.replay, state["replay"])
+        _load_buffer_state(self.aim_buffer, state["aim_buffer"])
+        self.curriculum.load_state_dict(state["curriculum"])
+        self.goal_transform.set_goals(state["goal_transform"]["goals"])
+        self.goal_transform.generator.set_state(state["goal_transform"]["generator"])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        _env_rng(self.env).bit_generator.state = rng["env"]
+        _env_rng(self.eval_env).bit_generator.state = rng["eval_env"]
+
+
+def _env_rng(env) -> np.random.Generator:
+    """The numpy generator of the point-maze simulator behind a TorchRL env."""
+    return env.base_env._env.np_random
+
+
+def _buffer_state(buffer) -> dict:
+    """The filled part of a replay buffer's storage, by position, and its write cursor."""
+    n = len(buffer)
+    return {"data": buffer.storage[:n].clone() if n else None, "cursor": int(buffer._writer._cursor)}
+
+
+def _load_buffer_state(buffer, state: dict) -> None:
+    # Extending an empty buffer with the rows in position order puts every row back at its
+    # position; the cursor then says where the next write goes (it differs once wrapped).
+    if state["data"] is not None:
+        buffer.extend(state["data"])
+    buffer._writer._cursor = state["cursor"]
+
+
+def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> dict:
+    """The newest readable checkpoint of a run: ``checkpoint.pt``, else (reported with a
+    warning) ``checkpoint.prev.pt``.
+
+    Args:
+        run_dir: the run directory.
+        cfg: when given, must equal the run's config except ``total_steps``.
+
+    Raises:
+        CheckpointError: no readable checkpoint, or one of another format or config.
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise CheckpointError(f"{run_dir} holds no run to resume (no config.json); start it without --resume")
+    errors = []
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        try:
+            state = load_checkpoint(run_dir / name)
+        except CheckpointError as err:
+            errors.append(str(err))
+            continue
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"{run_dir / name} has format {state.get('format')!r}, this pidcrl resumes "
+                                  f"{CHECKPOINT_FORMAT!r}; start the run again with --overwrite")
+        if errors:
+            warnings.warn(f"{run_dir / 'checkpoint.pt'} is unreadable (probably truncated); resuming from {name} "
+                          f"(step {state['step']}) instead", stacklevel=2)
+        if cfg is not None:
+            _check_same_run(state["config"], cfg.to_dict(), run_dir)
+        return state
+    raise CheckpointError(" and ".join(errors) + f"; nothing to resume in {run_dir}: start it again with --overwrite")
+
+
+def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
+    saved, given = dict(saved), dict(given)
+    saved.pop("total_steps"), given.pop("total_steps")
+    if json.loads(json.dumps(saved)) != json.loads(json.dumps(given)):
+        diff = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
+        raise ConfigError(f"--resume with a config that differs from the run's in {run_dir} ({', '.join(diff)}); "
+                          "resume without changing settings (only the step budget may change)")
+
+
+def _truncate_after(run_dir: Path, step: int) -> None:
+    """Drops the rows written after the checkpoint at ``step`` from the run's CSV files."""
+    paths = [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]
+    for path in paths:
+        if not path.is_file():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
+        if len(kept) != len(lines):
+            path.write_text("".join(kept))
+
+
+def _check_finite(metrics: dict, run_dir: Path, step: int) -> None:
+    bad = [k for k, v in metrics.items() if not torch.isfinite(torch.as_tensor(v)).all()]
+    if bad:
+        raise TrainingDivergedError(
+            f"non-finite {', '.join(bad)} at step {step}; training stopped before writing a checkpoint, so "
+            f"{run_dir / 'checkpoint.pt'} is the last good state. Lower agent.lr (or aim.lr) and continue with "
+            "--resume, or start again with --overwrite")
 
 
 def _write_rows(path: Path, rows, *, mode: str = "a") -> None:
@@ -196,23 +390,25 @@ def _write_rows(path: Path, rows, *, mode: str = "a") -> None:
         csv.writer(f).writerows(rows)
 
 
-def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig) -> None:
+def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig, run_dir: Path, step: int) -> None:
     """``aim.updates`` steps of the AIM potential, then its reward normalisation from them."""
     batches = [aim_buffer.sample(cfg.aim.batch_size) for _ in range(cfg.aim.updates)]
     for batch in batches:
         aim_optim.zero_grad(set_to_none=True)
-        aim_loss(batch)["loss_aim"].backward()
+        loss = aim_loss(batch)["loss_aim"]
+        _check_finite({"loss_aim": loss.detach()}, run_dir, step)
+        loss.backward()
         aim_optim.step()
     if batches:
         aim_loss.update_reward_normalisation(torch.cat(batches))
 
 
-def _save(run_dir: Path, cfg: TrainConfig, agent, aim_loss, curriculum, step: int) -> None:
-    save_checkpoint(run_dir / "checkpoint.pt", {
-        "format": "pidcrl-agent-1",
-        "config": cfg.to_dict(),
-        "step": step,
-        "sac_loss": agent.loss.state_dict(),
-        "aim_loss": aim_loss.state_dict(),
-        "curriculum": curriculum.state_dict(),
-    })
+def _save(run_dir: Path, cfg: TrainConfig, parts: _RunParts, step: int, counters: dict) -> None:
+    """The whole run state to ``checkpoint.pt``, written atomically; the previous one is kept as
+    ``checkpoint.prev.pt`` (the fallback if the newest is ever unreadable)."""
+    path = run_dir / "checkpoint.pt"
+    state = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "step": step, "counters": dict(counters),
+             **parts.state_dict()}
+    if path.exists():
+        os.replace(path, run_dir / "checkpoint.prev.pt")
+    save_checkpoint(path, state)

@@ -73,7 +73,7 @@ class PointMazeSim:
             k = int(np.argmax(bad_bounds | bad_wall))
             why = "outside the goal bounds" if bad_bounds[k] else "inside a wall"
             raise ValueError(
-                f"goal {tuple(g[k])} is {why} of {self.spec.name} (bounds {self.spec.goal_low}..{self.spec.goal_high}); "
+                f"goal ({g[k, 0]:g}, {g[k, 1]:g}) is {why} of {self.spec.name} (bounds {self.spec.goal_low}..{self.spec.goal_high}); "
                 "pass a goal in free space"
             )
         return g

@@ -1,0 +1,249 @@
+"""Issue 7: resume after a kill, checkpoint fallback, numerical guards, determinism, and bad
+input that gets one clear error and changes no file."""
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from pidcrl.checkpoint import CheckpointError
+from pidcrl.cli import main
+from pidcrl.config import ConfigError, TrainConfig, apply_overrides
+from pidcrl.dataset import DatasetError, TrajectoryRecorder, load_trajectories
+from pidcrl.envs.point_maze import PointMazeEnv
+from pidcrl.mazes import get_maze
+from pidcrl.palette.model import PaletteCheckpointError, PaletteConfig, load_palette
+from pidcrl.train import TrainingDivergedError, load_run_checkpoint, train
+
+ROOT = Path(__file__).parents[1]
+
+# A short OUTPACE run that records its dataset: every stateful part (both buffers, AIM, the
+# curriculum's generator, the random-walk goals, the dataset) takes part in the resume.
+RUN = ["total_steps=900", "eval_every=100", "eval_episodes=2", "agent.init_random_frames=200",
+       "agent.hidden=32,32", "agent.batch_size=32", "agent.buffer_size=500", "aim.every_frames=100",
+       "aim.updates=2", "aim.batch_size=32", "aim.buffer_size=300", "checkpoint_every=300", "num_threads=1",
+       "curriculum=outpace", "outpace.refresh_every=2", "record=true"]
+
+
+def run_config(*extra) -> TrainConfig:
+    return apply_overrides(TrainConfig(), RUN + list(extra))
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file under ``folder`` with its hash: equal snapshots = nothing changed."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def curves(run: Path) -> dict:
+    """What must match between an interrupted-and-resumed run and an uninterrupted one."""
+    evals = [line.rsplit(",", 1)[0] for line in (run / "eval.csv").read_text().splitlines()]  # minus wall time
+    logs = {str(p.relative_to(run)): p.read_text() for p in sorted((run / "logs").rglob("*.csv"))}
+    return {"eval": evals, "curriculum": (run / "curriculum.csv").read_text(),
+            "dataset": (run / "dataset" / "episodes.bin").read_bytes(), "logs": logs}
+
+
+KILLER = textwrap.dedent("""
+    import os, signal, sys
+    import pidcrl.train as t
+    from pidcrl.config import TrainConfig, apply_overrides
+    run_dir, kill_at, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+    write_rows = t._write_rows
+    def write_and_maybe_die(path, rows, *, mode="a"):
+        rows = list(rows)
+        write_rows(path, rows, mode=mode)
+        if path.name == "eval.csv" and rows and rows[-1][0] == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)  # mid-run, after rows the checkpoint does not hold
+    t._write_rows = write_and_maybe_die
+    t.train(apply_overrides(TrainConfig(), overrides), run_dir, progress=False)
+""")
+
+
+def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
+    reference = tmp_path / "reference"
+    train(run_config(), reference, progress=False)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.run([sys.executable, "-c", KILLER, str(killed), "500", *RUN], capture_output=True, text=True,
+                          cwd=ROOT)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    assert load_run_checkpoint(killed)["step"] == 300
+    assert "500," in (killed / "eval.csv").read_text()  # rows past the checkpoint were written...
+
+    train(run_config(), killed, resume=True, progress=False)
+    assert curves(killed) == curves(reference)  # ...and dropped: the curves are equal bit for bit
+    a, b = (torch.load(r / "checkpoint.pt", weights_only=False) for r in (reference, killed))
+    for key in ("sac_loss", "aim_loss"):
+        for name, value in a[key].items():
+            torch.testing.assert_close(b[key][name], value, rtol=0, atol=0)
+    assert load_trajectories(killed / "dataset").batch_size == (9,)
+
+
+def test_resume_extends_a_finished_run_like_one_long_run(tmp_path):
+    train(run_config("total_steps=600"), tmp_path / "short", progress=False)
+    train(run_config(), tmp_path / "short", resume=True, progress=False)
+    train(run_config(), tmp_path / "long", progress=False)
+    assert curves(tmp_path / "short") == curves(tmp_path / "long")
+
+
+def test_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    run = tmp_path / "run"
+    train(run_config("total_steps=600"), run, progress=False)
+    assert load_run_checkpoint(run)["step"] == 600
+    newest = run / "checkpoint.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])  # a torn copy, a full disk
+    with pytest.warns(UserWarning, match=r"truncated.*resuming from checkpoint.prev.pt \(step 300\)"):
+        assert load_run_checkpoint(run)["step"] == 300
+    (run / "checkpoint.prev.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="nothing to resume.*--overwrite"):
+        load_run_checkpoint(run)
+
+
+def test_resume_with_another_config_is_refused_and_changes_nothing(tmp_path):
+    run = tmp_path / "run"
+    train(run_config("total_steps=300"), run, progress=False)
+    before = snapshot(run)
+    with pytest.raises(ConfigError, match=r"differs from the run's.*\(agent\).*only the step budget"):
+        train(run_config("agent.lr=0.1"), run, resume=True, progress=False)
+    with pytest.raises(CheckpointError, match="no run to resume"):
+        train(run_config(), tmp_path / "empty", resume=True, progress=False)
+    assert snapshot(run) == before
+
+
+def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    from pidcrl.agent import SACAgent
+
+    update = SACAgent.update
+
+    def poisoned(self, batch):
+        out = update(self, batch)
+        if self.num_updates > 350:  # after the checkpoint at step 300
+            out["loss_qvalue"] = torch.tensor(float("nan"))
+        return out
+
+    monkeypatch.setattr(SACAgent, "update", poisoned)
+    with pytest.raises(TrainingDivergedError, match=r"non-finite loss_qvalue at step \d+.*checkpoint.pt.*--resume"):
+        train(run_config(), run, progress=False)
+    assert load_run_checkpoint(run)["step"] == 300
+
+
+def test_same_seed_same_curve_bitwise(tmp_path):
+    train(run_config("total_steps=400"), tmp_path / "a", progress=False)
+    train(run_config("total_steps=400"), tmp_path / "b", progress=False)
+    assert curves(tmp_path / "a") == curves(tmp_path / "b")
+
+
+# ---------------------------------------------------------------- bad input, nothing changed
+@pytest.fixture(scope="module")
+def existing_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("existing") / "run"
+    train(run_config("total_steps=200", "record=false", "curriculum=none"), run, progress=False)
+    return run
+
+
+def _palette_checkpoint(tmp_path: Path, maze: str) -> Path:
+    from pidcrl.palette.model import Palette
+
+    cfg = apply_overrides(PaletteConfig(), ["resolution=16", "unet.base_channels=8", "unet.channel_mult=1,2",
+                                            "unet.groups=4", "unet.attention_heads=2"])
+    path = tmp_path / f"{maze}.pt"
+    Palette(get_maze(maze), cfg).save(path)
+    return path
+
+
+BAD_INPUTS = {
+    "unknown maze": (lambda run: main(["train", "--maze", "PointUmaze", "--out", str(run)]),
+                     "unknown maze 'PointUmaze'.*Did you mean 'PointUMaze'"),
+    "mistyped key": (lambda run: main(["train", "--out", str(run), "--set", "agent.batchsize=3"]),
+                     "Did you mean 'agent.batch_size'"),
+    "negative steps": (lambda run: main(["train", "--out", str(run), "--steps", "-5"]),
+                       "total_steps must be positive"),
+    "k = 0": (lambda run: main(["train", "--out", str(run), "--set", "curriculum=pidcrl", "--set", "pidcrl.k=0"]),
+              "pidcrl needs k >= 1"),
+    "kappa <= 0": (lambda run: dataclasses.replace(get_maze("PointUMaze"), distance_threshold=0.0),
+                   "distance_threshold .*kappa.* must be positive"),
+    "image size": (lambda run: apply_overrides(PaletteConfig(), ["resolution=30"]).validate(),
+                   "resolution=30 must be a positive multiple of 8.*try 32"),
+    "goal in a wall": (lambda run: PointMazeEnv("PointUMaze").reset(options={"goal": (2.0, 4.0)}),
+                       r"goal \(2, 4\) is inside a wall of PointUMaze.*free space"),
+    "goal out of bounds": (lambda run: PointMazeEnv("PointUMaze").reset(options={"goal": (50.0, 0.0)}),
+                           r"goal \(50, 0\) is outside the goal bounds"),
+    "existing run": (lambda run: main(["train", "--out", str(run), "--steps", "200"]),
+                     "already holds a run.*--resume.*--overwrite"),
+    "resume nothing": (lambda run: main(["train", "--resume", str(run / "missing")]), "no run to resume"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_input_gets_one_clear_error_and_changes_nothing(case, existing_run, capsys):
+    call, message = BAD_INPUTS[case]
+    before = snapshot(existing_run)
+    try:
+        result = call(existing_run)
+    except (ConfigError, ValueError, CheckpointError) as err:
+        text = str(err)
+    else:
+        assert result == 2, f"{case}: no error"
+        text = capsys.readouterr().err
+        assert text.count("error:") == 1
+    assert re.search(message, text), text
+    assert snapshot(existing_run) == before
+
+
+def test_bad_checkpoints_and_datasets_are_refused(tmp_path):
+    spec = get_maze("PointUMaze")
+    other = _palette_checkpoint(tmp_path, "PointNMaze")
+    before = snapshot(tmp_path)
+    with pytest.raises(PaletteCheckpointError, match="PointNMaze"):
+        load_palette(other, spec=spec)
+    with pytest.raises(PaletteCheckpointError, match="does not exist|not found|missing"):
+        load_palette(tmp_path / "missing.pt", spec=spec)
+    torn = tmp_path / "torn.pt"
+    torn.write_bytes(other.read_bytes()[:500])
+    before = snapshot(tmp_path)
+    with pytest.raises(PaletteCheckpointError, match="truncated|unreadable"):
+        load_palette(torn, spec=spec)
+    TrajectoryRecorder(tmp_path / "d", maze="PointUMaze", seed=0, horizon=5).close()
+    meta = tmp_path / "d" / "meta.json"
+    meta.write_text(meta.read_text().replace('"schema_version": 1', '"schema_version": 99'))
+    before = snapshot(tmp_path)
+    with pytest.raises(DatasetError, match="schema version 99.*re-record"):
+        load_trajectories(tmp_path / "d")
+    assert snapshot(tmp_path) == before
+
+
+def test_recipe_resume_continues_an_interrupted_run(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import point_umaze
+    from pidcrl.recipe import run_recipe
+
+    argv = ["none", "--steps", "600", "--out", str(tmp_path), "--no-progress"]
+    for item in RUN[1:]:
+        if not item.startswith(("curriculum", "outpace", "record")):
+            argv += ["--set", item]
+    run_recipe(point_umaze.RECIPE, argv)
+    run = tmp_path / "none" / "seed0"
+    reference = curves_without_dataset(run)
+    # pretend the run died right after its step-300 checkpoint
+    os.replace(run / "checkpoint.prev.pt", run / "checkpoint.pt")
+    (run / "summary.json").unlink()
+    with pytest.raises(SystemExit):  # a plain second call refuses
+        run_recipe(point_umaze.RECIPE, argv)
+    run_recipe(point_umaze.RECIPE, argv + ["--resume"])
+    assert curves_without_dataset(run) == reference
+    assert json.loads((run / "summary.json").read_text())["steps"] == 600
+
+
+def curves_without_dataset(run: Path) -> dict:
+    evals = [line.rsplit(",", 1)[0] for line in (run / "eval.csv").read_text().splitlines()]
+    return {"eval": evals, "curriculum": (run / "curriculum.csv").read_text()}
