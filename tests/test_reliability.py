@@ -247,3 +247,12 @@ def test_recipe_resume_continues_an_interrupted_run(tmp_path):
 def curves_without_dataset(run: Path) -> dict:
     evals = [line.rsplit(",", 1)[0] for line in (run / "eval.csv").read_text().splitlines()]
     return {"eval": evals, "curriculum": (run / "curriculum.csv").read_text()}
+
+
+def test_pidcrl_run_resumes_like_one_long_run(tmp_path):
+    """PIDCRL's inpainting and selection generators are part of the checkpoint."""
+    extra = ["curriculum=pidcrl", "record=false", "pidcrl.k=4", "checkpoint_every=200"]
+    train(run_config("total_steps=200", *extra), tmp_path / "short", progress=False)
+    train(run_config("total_steps=400", *extra), tmp_path / "short", resume=True, progress=False)
+    train(run_config("total_steps=400", *extra), tmp_path / "long", progress=False)
+    assert curves_without_dataset(tmp_path / "short") == curves_without_dataset(tmp_path / "long")
