@@ -3,17 +3,24 @@
 Prints, in one run:
   * env steps/s: pidcrl's maze (raw gymnasium, native vector env, TorchRL stack with a policy)
     beside gymnasium-robotics' PointMaze_UMaze-v3 (raw and through the same TorchRL stack);
-  * SAC updates/s at the default sizes: the plain torchrl pattern (one buffer sample and the
-    full SACLoss every update, per-tensor Adam) and pidcrl's path (one buffer call for many
-    batches, critic-only steps between actor steps, fused Adam, denormals flushed), with 1 and
-    2 threads.
+  * SAC updates/s at the default and the paper sizes, with 1 and 2 threads, of: the plain
+    torchrl pattern (one buffer sample and the full SACLoss every update, per-tensor Adam);
+    pidcrl's plain path (``SACConfig(update="plain")``: one buffer call for many batches,
+    critic-only steps between actor steps, fused Adam, denormals flushed, SACLoss on the batch
+    TensorDict); and the same schedule through ``FastSACUpdate`` (``update="fast"``), in fp32
+    and with ``bf16=True``. Ratios are against pidcrl's plain path. The four are measured
+    interleaved, in rounds, in one process (the median round is reported), so that a noisy,
+    shared machine slows them alike;
+  * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16).
 
-Run: ``python benchmarks/throughput.py [--quick]``.
+Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-train]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import tempfile
 import time
 
 import gymnasium as gym
@@ -22,10 +29,11 @@ import torch
 
 import pidcrl  # noqa: F401
 from pidcrl.agent import SACConfig, make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.config import TrainConfig
 from pidcrl.envs import PointMazeVectorEnv
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
-from pidcrl.train import STORED_KEYS, sample_batches
+from pidcrl.train import STORED_KEYS, sample_batches, train
 
 
 def timed(fn, n):
@@ -88,7 +96,7 @@ def learner(cfg: SACConfig, spec):
     return agent, rb, aim
 
 
-def plain_updates(cfg, spec, n):
+def torchrl_pattern(cfg, spec):
     """torchrl's documented pattern: sample, full loss, one backward, three optimiser steps."""
     agent, rb, aim = learner(cfg, spec)
     loss = agent.loss
@@ -106,62 +114,107 @@ def plain_updates(cfg, spec, n):
             for o in optims:
                 o.step()
             agent.target_updater.step()
-    return timed(run, n)
+    return run
 
 
-def fast_updates(cfg, spec, n):
-    """pidcrl's path, as the training loop runs it (denormals flushed)."""
+def pidcrl_updates(cfg, spec):
+    """``SACAgent.update`` as the training loop runs it (one buffer call, denormals flushed)."""
     agent, rb, aim = learner(cfg, spec)
 
     def run(m):
-        for batch in sample_batches(rb, m, cfg.batch_size):
-            agent.update(aim.reward(batch))
-    torch.set_flush_denormal(True)
-    try:
-        return timed(run, n)
-    finally:
-        torch.set_flush_denormal(False)
+        torch.set_flush_denormal(True)
+        try:
+            for batch in sample_batches(rb, m, cfg.batch_size):
+                agent.update(aim.reward(batch))
+        finally:
+            torch.set_flush_denormal(False)
+    return run
+
+
+def interleaved(runners, n, rounds=5):
+    """Updates/s of each runner: after a warm-up, ``rounds`` rounds of ``n // rounds`` updates
+    each, one runner after the other; the median round."""
+    per_round = max(1, n // rounds)
+    for run in runners.values():
+        run(max(2, per_round // 5))
+    rates = {name: [] for name in runners}
+    for _ in range(rounds):
+        for name, run in runners.items():
+            t = time.perf_counter()
+            run(per_round)
+            rates[name].append(per_round / (time.perf_counter() - t))
+    return {name: statistics.median(r) for name, r in rates.items()}
+
+
+def training_steps(agent_cfg: SACConfig, total_steps: int) -> float:
+    """Env steps/s of a whole ``pidcrl.train.train`` run (collection, AIM, SAC updates, evals)."""
+    cfg = TrainConfig(total_steps=total_steps, num_threads=1, checkpoint_every=0, agent=agent_cfg)
+    with tempfile.TemporaryDirectory() as run_dir:
+        t = time.perf_counter()
+        train(cfg, run_dir, progress=False)
+        return total_steps / (time.perf_counter() - t)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
+    parser.add_argument("--skip-env", action="store_true", help="skip the env steps/s section")
+    parser.add_argument("--skip-train", action="store_true", help="skip the whole training runs")
     args = parser.parse_args()
     q = 10 if args.quick else 1
     torch.set_num_threads(1)
     spec = get_maze("PointUMaze")
-    import gymnasium_robotics
 
-    gym.register_envs(gymnasium_robotics)
+    if not args.skip_env:
+        import gymnasium_robotics
 
-    print("== env steps/s (1 torch thread, random actions unless noted) ==")
-    base = raw_gym_steps("PointMaze_UMaze-v3", 20_000 // q)
-    rows = [
-        ("gymnasium-robotics PointMaze_UMaze-v3, raw gymnasium", base),
-        ("pidcrl PointUMaze, raw gymnasium (single env)", raw_gym_steps("pidcrl/PointUMaze-v0", 20_000 // q)),
-        ("pidcrl PointUMaze, native vector env x16", vector_steps(16, 200_000 // q)),
-        ("gymnasium-robotics PointMaze_UMaze-v3, TorchRL stack", torchrl_steps(gymnasium_robotics_torchrl_env(), 5_000 // q)),
-        ("pidcrl PointUMaze, TorchRL stack x1", torchrl_steps(make_env(spec, num_envs=1, seed=0), 5_000 // q)),
-    ]
-    env16 = make_env(spec, num_envs=16, seed=0)
-    actor = make_sac_agent(env16, spec).actor
-    rows.append(("pidcrl PointUMaze, TorchRL stack x16 + 256x2 SAC actor", torchrl_steps(env16, 100_000 // q, actor)))
-    env1 = make_env(spec, num_envs=1, seed=0)
-    rows.append(("pidcrl PointUMaze, TorchRL stack x1 + 256x2 SAC actor",
-                 torchrl_steps(env1, 5_000 // q, make_sac_agent(env1, spec).actor)))
-    for name, value in rows:
-        print(f"  {name:58s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
+        gym.register_envs(gymnasium_robotics)
+        print("== env steps/s (1 torch thread, random actions unless noted) ==")
+        base = raw_gym_steps("PointMaze_UMaze-v3", 20_000 // q)
+        rows = [
+            ("gymnasium-robotics PointMaze_UMaze-v3, raw gymnasium", base),
+            ("pidcrl PointUMaze, raw gymnasium (single env)", raw_gym_steps("pidcrl/PointUMaze-v0", 20_000 // q)),
+            ("pidcrl PointUMaze, native vector env x16", vector_steps(16, 200_000 // q)),
+            ("gymnasium-robotics PointMaze_UMaze-v3, TorchRL stack", torchrl_steps(gymnasium_robotics_torchrl_env(), 5_000 // q)),
+            ("pidcrl PointUMaze, TorchRL stack x1", torchrl_steps(make_env(spec, num_envs=1, seed=0), 5_000 // q)),
+        ]
+        env16 = make_env(spec, num_envs=16, seed=0)
+        actor = make_sac_agent(env16, spec).actor
+        rows.append(("pidcrl PointUMaze, TorchRL stack x16 + 256x2 SAC actor", torchrl_steps(env16, 100_000 // q, actor)))
+        env1 = make_env(spec, num_envs=1, seed=0)
+        rows.append(("pidcrl PointUMaze, TorchRL stack x1 + 256x2 SAC actor",
+                     torchrl_steps(env1, 5_000 // q, make_sac_agent(env1, spec).actor)))
+        for name, value in rows:
+            print(f"  {name:58s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
 
-    print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch) ==")
-    n = 600 // q
-    for label, cfg in (("default 2x256, batch 256", SACConfig()),
-                       ("paper 3x512, batch 512", SACConfig(hidden=(512, 512, 512), batch_size=512))):
+    print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch; interleaved, median of 5 rounds) ==")
+    sizes = (("default 2x256, batch 256", dict(), 600 // q),
+             ("paper 3x512, batch 512", dict(hidden=(512, 512, 512), batch_size=512), 150 // q))
+    for label, size, n in sizes:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            plain = plain_updates(cfg, spec, n)
-            fast = fast_updates(cfg, spec, n)
-            print(f"  {label:26s} threads {threads}: plain {plain:6.1f}/s   pidcrl {fast:6.1f}/s   ({fast / plain:4.2f}x)")
+            rates = interleaved({
+                "torchrl": torchrl_pattern(SACConfig(**size), spec),
+                "plain": pidcrl_updates(SACConfig(**size, update="plain"), spec),
+                "fast": pidcrl_updates(SACConfig(**size, update="fast"), spec),
+                "fast bf16": pidcrl_updates(SACConfig(**size, update="fast", bf16=True), spec),
+            }, n)
+            plain = rates["plain"]
+            cells = "   ".join(f"{name} {rate:6.1f}/s ({rate / plain:4.2f}x)" for name, rate in rates.items())
+            print(f"  {label:26s} threads {threads}: {cells}", flush=True)
     torch.set_num_threads(1)
+
+    if not args.skip_train:
+        steps = 3000 // q
+        print(f"== whole training runs: env steps/s (pidcrl.train.train, PointUMaze, no curriculum, {steps} steps, "
+              f"{min(1000, steps // 3)} random, 1 learner thread) ==")
+        rates = {}
+        for name, kw in (("plain", dict(update="plain")), ("fast", dict(update="fast")),
+                         ("fast bf16", dict(update="fast", bf16=True))):
+            rates[name] = training_steps(SACConfig(init_random_frames=min(1000, steps // 3), **kw), steps)
+            print(f"  {name:10s} {rates[name]:7.1f} env steps/s ({rates[name] / rates['plain']:4.2f}x plain)", flush=True)
+        torch.set_flush_denormal(False)  # train() turns it on for the process
+        torch.set_num_threads(1)
 
 
 if __name__ == "__main__":

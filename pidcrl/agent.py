@@ -21,7 +21,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from pidcrl.mazes import MazeSpec
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
-from pidcrl.objectives import AIMLoss, make_aim_potential
+from pidcrl.objectives import AIMLoss, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
 
 __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_replay_buffer", "make_aim", "success_reward"]
 
@@ -46,6 +46,16 @@ class SACConfig:
     its goal, recomputed after HER relabelling, does not bootstrap. The AIM reward is negative
     everywhere, so ending the episode at the goal is what makes reaching it worth more than
     hovering beside it.
+
+    ``update``: ``"fast"`` runs :class:`pidcrl.objectives.FastSACUpdate`, the same update as
+    ``"plain"`` (torchrl's ``SACLoss`` on the batch TensorDict) on the same parameters and
+    optimisers, without TensorDicts on the hot path; with the same seed both give the same
+    losses and parameters to float rounding (1.4-1.7x the plain update's updates/s at the
+    default sizes, 1.1-1.2x at the paper's). ``bf16`` (fast update only) runs its
+    hidden-to-hidden matmuls in bfloat16 with fp32 master weights and optimisers: on this CPU's
+    AMX 1.1-1.4x the fp32 fast update at the default sizes and 2.1-2.5x at the paper's
+    (``benchmarks/throughput.py``), with losses within 4e-4 relative of fp32
+    (``tests/test_fast_sac.py``).
     """
 
     hidden: tuple[int, ...] = (256, 256)
@@ -67,6 +77,8 @@ class SACConfig:
     her_ratio: float = 0.8
     alpha_update: str = "sgd"
     terminal_on_success: bool = True
+    update: str = "fast"
+    bf16: bool = False
 
 
 @dataclass
@@ -115,13 +127,24 @@ class SACAgent:
     optim_alpha: torch.optim.Optimizer
     config: SACConfig
     num_updates: int = field(default=0)
+    fast: FastSACUpdate | None = field(default=None, repr=False)
 
     def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """One SAC update on a batch whose ``("next", "reward")`` is already the training reward.
 
         The critic is updated every call, the actor, temperature and target networks every
-        ``actor_update_every`` calls (the reference's schedule).
+        ``actor_update_every`` calls (the reference's schedule). Runs :attr:`fast` when set
+        (``config.update="fast"``), else :meth:`plain_update`'s torchrl ``SACLoss`` path.
         """
+        if self.fast is None:
+            return self.plain_update(batch)
+        update_actor = self.num_updates % self.config.actor_update_every == 0
+        self.num_updates += 1
+        tensors = sac_batch(batch)
+        return self.fast.full_step(tensors) if update_actor else self.fast.critic_step(tensors)
+
+    def plain_update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """:meth:`update` through torchrl's ``SACLoss`` on the batch TensorDict."""
         update_actor = self.num_updates % self.config.actor_update_every == 0
         self.num_updates += 1
         self.optim_critic.zero_grad(set_to_none=True)
@@ -145,17 +168,20 @@ class SACAgent:
         self.target_updater.step()
         return {k: losses[k].detach() for k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
 
-    @torch.no_grad()
     def _sgd_alpha_step(self, entropy: torch.Tensor) -> None:
         """The reference's temperature step: plain gradient descent on alpha (not log-alpha)."""
         cfg = self.config
-        alpha = self.loss.log_alpha.exp() - cfg.alpha_lr * (entropy - cfg.target_entropy)
-        self.loss.log_alpha.copy_(alpha.clamp(cfg.min_alpha, cfg.max_alpha).log())
+        sgd_alpha_step(self.loss.log_alpha, entropy, lr=cfg.alpha_lr, target_entropy=cfg.target_entropy,
+                       min_alpha=cfg.min_alpha, max_alpha=cfg.max_alpha)
 
 
 def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:
     """Builds actor, twin Q, ``SACLoss``, soft target updates and optimisers for a maze env."""
     cfg = config or SACConfig()
+    if cfg.update not in ("fast", "plain"):
+        raise ValueError(f"update must be 'fast' or 'plain', got {cfg.update!r}")
+    if cfg.bf16 and cfg.update != "fast":
+        raise ValueError("bf16 needs the fast update (update='fast')")
     act_dim = env.action_spec.shape[-1]
     obs_s, goal_s = observation_scaler(spec), position_scaler(spec)
     actor_net = _ActorNet(
@@ -190,7 +216,7 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     critic_params = list(loss.qvalue_network_params.flatten_keys().values())
     actor_params = list(loss.actor_network_params.flatten_keys().values())
-    return SACAgent(
+    agent = SACAgent(
         actor=actor,
         qvalue=qvalue,
         loss=loss,
@@ -200,6 +226,13 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr),
         config=cfg,
     )
+    if cfg.update == "fast":
+        agent.fast = FastSACUpdate(
+            loss, optim_actor=agent.optim_actor, optim_critic=agent.optim_critic, optim_alpha=agent.optim_alpha,
+            target_updater=target_updater, alpha_update=cfg.alpha_update, alpha_lr=cfg.alpha_lr,
+            min_alpha=cfg.min_alpha, max_alpha=cfg.max_alpha, bf16=cfg.bf16,
+        )
+    return agent
 
 
 class _ActorNet(torch.nn.Module):

@@ -1,0 +1,134 @@
+"""The fast SAC update against torchrl's ``SACLoss`` path (``SACConfig.update="plain"``)."""
+
+import copy
+
+import pytest
+import torch
+
+from pidcrl.agent import SACConfig, make_her_replay_buffer, make_sac_agent
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.mazes import get_maze
+from pidcrl.objectives import FastSACUpdate, sac_batch
+from pidcrl.train import STORED_KEYS
+
+SPEC = get_maze("PointUMaze")
+DEFAULT = dict(hidden=(256, 256), batch_size=256)
+PAPER = dict(hidden=(512, 512, 512), batch_size=512)
+# bf16 against fp32, same seed and batch: the losses and entropy (measured within 4e-4
+# relative over 6 updates at both sizes) ...
+BF16_LOSS_RTOL = 5e-3
+# ... and the parameters: Adam's first steps move each weight by at most ~lr, so after k steps
+# the two runs differ by at most ~2 k lr, where bf16 flips the sign of a small gradient
+# (measured: 2.0 lr after one update, 6.3 lr after six).
+BF16_PARAM_ATOL_PER_STEP = 2.2
+
+
+def _agent(**cfg):
+    torch.manual_seed(0)
+    env = make_env(SPEC, num_envs=2, seed=0)
+    return env, make_sac_agent(env, SPEC, SACConfig(**cfg))
+
+
+def _batches(env, agent, n, batch_size):
+    torch.manual_seed(1)
+    with torch.no_grad():
+        data = env.rollout(150, agent.actor, break_when_any_done=False)
+    rb = make_her_replay_buffer(SPEC, agent.config)
+    rb.extend(data.select(*STORED_KEYS).reshape(-1))
+    batches = []
+    for _ in range(n):
+        batch = rb.sample(batch_size)
+        batch.set(("next", "desired_goal"), batch["desired_goal"])
+        batch.set(("next", "reward"), -torch.rand(batch_size, 1))  # an AIM-like negative reward
+        batch.set(("next", "terminated"), torch.rand(batch_size, 1) < 0.2)  # some transitions do not bootstrap
+        batches.append(batch)
+    return batches
+
+
+def _params(agent):
+    loss = agent.loss
+    out = {("log_alpha",): loss.log_alpha}
+    for name in ("actor_network_params", "qvalue_network_params", "target_qvalue_network_params"):
+        out.update({(name, *key): value for key, value in getattr(loss, name).items(True, True)})
+    return out
+
+
+def _assert_params_close(a, b, **tol):
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    for key in pa:
+        torch.testing.assert_close(pa[key], pb[key], msg=lambda m: f"{key}: {m}", **tol)
+
+
+@pytest.mark.parametrize("size, alpha_update", [(DEFAULT, "sgd"), (DEFAULT, "adam"), (PAPER, "sgd"), (PAPER, "adam")],
+                         ids=["default-sgd", "default-adam", "paper-sgd", "paper-adam"])
+def test_fast_update_matches_sacloss(size, alpha_update):
+    env, plain = _agent(**size, alpha_update=alpha_update, update="plain")
+    _, fast = _agent(**size, alpha_update=alpha_update, update="fast")
+    assert plain.fast is None and isinstance(fast.fast, FastSACUpdate)
+    _assert_params_close(plain, fast, atol=0.0, rtol=0.0)  # same initialisation
+    for step, batch in enumerate(_batches(env, plain, 4, size["batch_size"])):
+        torch.manual_seed(100 + step)  # the same noise for both: next actions, then (full steps) policy actions
+        expected = plain.update(batch.clone())
+        torch.manual_seed(100 + step)
+        got = fast.update(batch.clone())
+        full = step % 2 == 0
+        assert set(got) == set(expected) == ({"loss_qvalue", "loss_actor", "alpha", "entropy"} if full else {"loss_qvalue"})
+        for key in expected:
+            torch.testing.assert_close(got[key], expected[key], atol=1e-5, rtol=1e-5, msg=lambda m: f"step {step} {key}: {m}")
+        # critic, actor, temperature and target networks after each update (critic-only and full)
+        _assert_params_close(plain, fast, atol=1e-5, rtol=1e-5)
+    assert fast.num_updates == plain.num_updates == 4
+
+
+@pytest.mark.parametrize("size", [DEFAULT, PAPER], ids=["default", "paper"])
+def test_bf16_stays_close_to_fp32(size):
+    env, fp32 = _agent(**size)
+    _, bf16 = _agent(**size, bf16=True)
+    assert bf16.fast.bf16 and not fp32.fast.bf16
+    lr = fp32.config.lr
+    for step, batch in enumerate(_batches(env, fp32, 4, size["batch_size"])):
+        torch.manual_seed(100 + step)
+        expected = fp32.update(batch.clone())
+        torch.manual_seed(100 + step)
+        got = bf16.update(batch.clone())
+        for key in expected:
+            torch.testing.assert_close(got[key], expected[key], atol=1e-3, rtol=BF16_LOSS_RTOL,
+                                       msg=lambda m: f"step {step} {key}: {m}")
+        _assert_params_close(fp32, bf16, atol=BF16_PARAM_ATOL_PER_STEP * lr * (step + 1), rtol=0.0)
+        assert all(p.dtype == torch.float32 for p in _params(bf16).values())  # fp32 masters
+
+
+def test_fast_update_follows_checkpoint_loads():
+    """The fast path holds the loss's own tensors: a state-dict load reaches it."""
+    env, a = _agent(**DEFAULT)
+    _, b = _agent(**DEFAULT)
+    batch = _batches(env, a, 1, 256)[0]
+    for _ in range(2):
+        a.update(batch.clone())
+    # deep copies, as from a checkpoint file (an optimiser's loaded state would alias a's tensors)
+    b.loss.load_state_dict(copy.deepcopy(a.loss.state_dict()))
+    b.optim_actor.load_state_dict(copy.deepcopy(a.optim_actor.state_dict()))
+    b.optim_critic.load_state_dict(copy.deepcopy(a.optim_critic.state_dict()))
+    b.num_updates = a.num_updates
+    _assert_params_close(a, b, atol=0.0, rtol=0.0)
+    torch.testing.assert_close(b.fast.q_layers[1][0], a.loss.qvalue_network_params["module", "net", "2", "weight"])
+    torch.manual_seed(5)
+    out_a = a.update(batch.clone())
+    torch.manual_seed(5)
+    out_b = b.update(batch.clone())
+    torch.testing.assert_close(out_b, out_a, atol=0.0, rtol=0.0)
+    _assert_params_close(a, b, atol=0.0, rtol=0.0)
+
+
+def test_config_checks_and_batch_checks():
+    env = make_env(SPEC, num_envs=1, seed=0)
+    with pytest.raises(ValueError, match="bf16 needs the fast update"):
+        make_sac_agent(env, SPEC, SACConfig(update="plain", bf16=True))
+    with pytest.raises(ValueError, match="update must be"):
+        make_sac_agent(env, SPEC, SACConfig(update="quick"))
+    _, agent = _agent(hidden=(32, 32), batch_size=32)
+    batch = _batches(env, agent, 1, 32)[0]
+    batch.set("priority_weight", torch.ones(32))
+    with pytest.raises(ValueError, match="priority_weight"):
+        sac_batch(batch)
