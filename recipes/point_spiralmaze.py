@@ -8,18 +8,21 @@ the dataset), ``palette``, ``outpace``, ``none``, ``report``. Everything lands u
 
     python recipes/point_spiralmaze.py                       # PIDCRL, 600k steps, seed 0
     python recipes/point_spiralmaze.py pipeline --seed 0 1 2
-    python recipes/point_spiralmaze.py pidcrl --set pidcrl.selector=aim --seed 0 1 2
+    python recipes/point_spiralmaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_spiralmaze.py outpace --seed 0 1 2
     python recipes/point_spiralmaze.py none --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
 """
 
 from pidcrl.agent import AIMConfig
 from pidcrl.config import TrainConfig
+from pidcrl.curricula.pidcrl import PIDCRLConfig
 from pidcrl.palette import PaletteConfig
 from pidcrl.recipe import Recipe, run_recipe
 
+# PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral).
 RECIPE = Recipe(
-    agent=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=10_000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000)),
+    agent=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=10_000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
+                      pidcrl=PIDCRLConfig(selector="q")),
     palette=PaletteConfig(resolution=32, steps=3000),
 )
 

@@ -8,18 +8,21 @@ the dataset), ``palette``, ``outpace``, ``none``, ``report``. Everything lands u
 
     python recipes/point_umaze.py                       # PIDCRL, 40k steps, seed 0
     python recipes/point_umaze.py pipeline --seed 0 1 2
-    python recipes/point_umaze.py pidcrl --set pidcrl.selector=aim --seed 0 1 2
+    python recipes/point_umaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_umaze.py outpace --seed 0 1 2
     python recipes/point_umaze.py none --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
 """
 
 from pidcrl.agent import AIMConfig
 from pidcrl.config import TrainConfig
+from pidcrl.curricula.pidcrl import PIDCRLConfig
 from pidcrl.palette import PaletteConfig
 from pidcrl.recipe import Recipe, run_recipe
 
+# PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral).
 RECIPE = Recipe(
-    agent=TrainConfig(maze="PointUMaze", total_steps=40_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0)),
+    agent=TrainConfig(maze="PointUMaze", total_steps=40_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0),
+                      pidcrl=PIDCRLConfig(selector="average")),
     palette=PaletteConfig(resolution=32, steps=3000),
 )
 

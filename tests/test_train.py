@@ -111,7 +111,7 @@ def test_recipe_pipeline_end_to_end(tmp_path):
     goals = _rows(teacher / "curriculum.csv")
     assert [float(g["goal_x"]) for g in goals] == pytest.approx(data["goal"][:, 0].tolist(), abs=1e-4)
     assert (root / "palette" / "palette.pt").exists()
-    run = root / "pidcrl-aim_q" / "seed0"
+    run = root / "pidcrl-average" / "seed0"
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["curriculum"] == "pidcrl" and cfg["pidcrl"]["checkpoint"] == str(root / "palette" / "palette.pt")
     assert len(_rows(run / "eval.csv")) == 1 and (run / "curriculum.png").exists()
