@@ -98,7 +98,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     p_report = sub.add_parser("report", help="curves and steps-to-success table from run directories")
     p_report.add_argument("runs", nargs="+", metavar="LABEL=DIR",
-                          help="a label and a run directory, or a folder of seed run directories")
+                          help="a label and a run directory, or a folder of seed run directories, or "
+                          "several of them separated by commas (pooled under one label)")
     p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and success.png")
     p_report.add_argument("--title", default="")
 

@@ -101,8 +101,13 @@ def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | Non
     return float(cols["step"][hit[0]]) if len(hit) else None
 
 
-def find_runs(directory: str | Path) -> list[Path]:
-    """The ``eval.csv`` files of a run directory or of a folder of run directories (seeds)."""
+def find_runs(directory: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The ``eval.csv`` files of a run directory or of a folder of run directories (seeds), or of
+    several such directories (a list, or one string of comma-separated paths), pooled."""
+    if isinstance(directory, str) and "," in directory:
+        directory = directory.split(",")
+    if not isinstance(directory, (str, Path)):
+        return [p for d in directory for p in find_runs(d)]
     directory = Path(directory)
     if (directory / "eval.csv").is_file():
         return [directory / "eval.csv"]
@@ -125,7 +130,7 @@ def _summary(paths: Sequence[Path]) -> dict:
     return {"hits": hits, "reached": reached, "final": final, "wall": wall, "share": share}
 
 
-def write_report(groups: dict[str, str | Path], out: str | Path, *, title: str = "") -> Path:
+def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str | Path, *, title: str = "") -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
     seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
     (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and

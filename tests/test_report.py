@@ -34,6 +34,9 @@ def test_report_table_and_figure(tmp_path):
     md = (tmp_path / "rep" / "report.md").read_text()
     assert f"| A | 3 | {np.mean([2000, 3000, 3000]):,.0f} +- {np.std([2000, 3000, 3000]):,.0f} | 2,000, 3,000, 3,000 |" in md
     assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - |" in md
+    # several folders pooled under one label
+    assert main(["report", f"AB={tmp_path / 'm1'},{tmp_path / 'm2'}", "--out", str(tmp_path / "pooled")]) == 0
+    assert "| AB | 5 | - (4 of 5 seeds reach it) | 2,000, 3,000, 3,000, 3,000, - |" in (tmp_path / "pooled" / "report.md").read_text()
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "rep" / "final_distance.png").read_bytes()[:4] == b"\x89PNG"
 
