@@ -78,7 +78,7 @@ def _parser(description: str | None) -> argparse.ArgumentParser:
     return p
 
 
-def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str, *, seeds, record=False,
+def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | None = None, *, seeds, record=False,
               checkpoint="", skip_existing=False) -> list[Path]:
     from pidcrl.train import train
 
@@ -86,7 +86,8 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str, *,
     out = []
     for seed in seeds:
         cfg = recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
-        run_dir = root / folder / f"seed{seed}"
+        # PIDCRL runs are filed by their selector: pidcrl-<selector>/seed<n>
+        run_dir = root / (folder or f"pidcrl-{cfg.pidcrl.selector}") / f"seed{seed}"
         if skip_existing and (run_dir / "summary.json").exists():
             print(f"skip {run_dir} (done)")
             out.append(run_dir / "eval.csv")
@@ -98,11 +99,6 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str, *,
         out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
         print(f"wrote {out[-1]}")
     return out
-
-
-def _selector(recipe: Recipe, args) -> str:
-    cfg = apply_overrides(TrainConfig.from_dict(recipe.agent.to_dict()), args.overrides)
-    return cfg.pidcrl.selector
 
 
 def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> Path:
@@ -156,14 +152,14 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
         own = root / "palette" / "palette.pt"
         if args.phase == "pidcrl":
             ckpt = str(args.checkpoint or (own if own.exists() else ""))
-            return _rl_phase(recipe, args, root, "pidcrl", f"pidcrl-{_selector(recipe, args)}", seeds=seeds,
+            return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds,
                              checkpoint=ckpt)
         # pipeline
         tseed = recipe.teacher_seed
         done = []
         done += _rl_phase(recipe, args, root, "outpace", "teacher", seeds=[tseed], record=True, skip_existing=True)
         done.append(_palette_phase(recipe, args, root, skip_existing=True))
-        done += _rl_phase(recipe, args, root, "pidcrl", f"pidcrl-{_selector(recipe, args)}", seeds=seeds,
+        done += _rl_phase(recipe, args, root, "pidcrl", seeds=seeds,
                           checkpoint=str(args.checkpoint or own), skip_existing=True)
         done.append(_report(recipe, root))
         return done
