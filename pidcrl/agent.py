@@ -22,6 +22,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from pidcrl.mazes import MazeSpec
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
 from pidcrl.objectives import AIMLoss, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
+from pidcrl.overrides import ConfigError
 
 __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_replay_buffer", "make_aim", "success_reward"]
 
@@ -80,6 +81,20 @@ class SACConfig:
     update: str = "fast"
     bf16: bool = False
 
+    def validate(self) -> "SACConfig":
+        """Checks the choices a user can get wrong; raises :class:`ConfigError` naming the fix."""
+        if self.update not in ("fast", "plain"):
+            raise ConfigError(f"agent.update must be 'fast' or 'plain', got {self.update!r}")
+        if self.bf16 and self.update != "fast":
+            raise ConfigError("agent.bf16 needs the fast update: set agent.update=fast")
+        if self.alpha_update not in ("sgd", "adam"):
+            raise ConfigError(f"agent.alpha_update must be 'sgd' or 'adam', got {self.alpha_update!r}")
+        if not 0.0 <= self.her_ratio <= 1.0:
+            raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.her_ratio}")
+        if self.utd_ratio <= 0:
+            raise ConfigError(f"agent.utd_ratio must be positive, got {self.utd_ratio}")
+        return self
+
 
 @dataclass
 class AIMConfig:
@@ -134,19 +149,17 @@ class SACAgent:
 
         The critic is updated every call, the actor, temperature and target networks every
         ``actor_update_every`` calls (the reference's schedule). Runs :attr:`fast` when set
-        (``config.update="fast"``), else :meth:`plain_update`'s torchrl ``SACLoss`` path.
+        (``config.update="fast"``), else torchrl's ``SACLoss`` on the batch TensorDict.
         """
-        if self.fast is None:
-            return self.plain_update(batch)
         update_actor = self.num_updates % self.config.actor_update_every == 0
         self.num_updates += 1
-        tensors = sac_batch(batch)
-        return self.fast.full_step(tensors) if update_actor else self.fast.critic_step(tensors)
+        if self.fast is not None:
+            tensors = sac_batch(batch)
+            return self.fast.full_step(tensors) if update_actor else self.fast.critic_step(tensors)
+        return self._plain_step(batch, update_actor)
 
-    def plain_update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+    def _plain_step(self, batch: TensorDictBase, update_actor: bool) -> dict[str, torch.Tensor]:
         """:meth:`update` through torchrl's ``SACLoss`` on the batch TensorDict."""
-        update_actor = self.num_updates % self.config.actor_update_every == 0
-        self.num_updates += 1
         self.optim_critic.zero_grad(set_to_none=True)
         if not update_actor:
             # critic-only step: skip the actor and temperature losses altogether
@@ -156,32 +169,24 @@ class SACAgent:
             return {"loss_qvalue": loss_q.detach()}
         losses = self.loss(batch)
         self.optim_actor.zero_grad(set_to_none=True)
-        if self.config.alpha_update == "adam":
+        cfg = self.config
+        if cfg.alpha_update == "adam":
             self.optim_alpha.zero_grad(set_to_none=True)
             (losses["loss_qvalue"] + losses["loss_actor"] + losses["loss_alpha"]).backward()
             self.optim_alpha.step()
         else:
             (losses["loss_qvalue"] + losses["loss_actor"]).backward()
-            self._sgd_alpha_step(losses["entropy"])
+            sgd_alpha_step(self.loss.log_alpha, losses["entropy"], lr=cfg.alpha_lr, target_entropy=cfg.target_entropy,
+                           min_alpha=cfg.min_alpha, max_alpha=cfg.max_alpha)
         self.optim_critic.step()
         self.optim_actor.step()
         self.target_updater.step()
         return {k: losses[k].detach() for k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
 
-    def _sgd_alpha_step(self, entropy: torch.Tensor) -> None:
-        """The reference's temperature step: plain gradient descent on alpha (not log-alpha)."""
-        cfg = self.config
-        sgd_alpha_step(self.loss.log_alpha, entropy, lr=cfg.alpha_lr, target_entropy=cfg.target_entropy,
-                       min_alpha=cfg.min_alpha, max_alpha=cfg.max_alpha)
-
 
 def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:
     """Builds actor, twin Q, ``SACLoss``, soft target updates and optimisers for a maze env."""
-    cfg = config or SACConfig()
-    if cfg.update not in ("fast", "plain"):
-        raise ValueError(f"update must be 'fast' or 'plain', got {cfg.update!r}")
-    if cfg.bf16 and cfg.update != "fast":
-        raise ValueError("bf16 needs the fast update (update='fast')")
+    cfg = (config or SACConfig()).validate()
     act_dim = env.action_spec.shape[-1]
     obs_s, goal_s = observation_scaler(spec), position_scaler(spec)
     actor_net = _ActorNet(

@@ -84,16 +84,7 @@ class TrainConfig:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
         if self.random_walk < 0 or self.random_walk_every <= 0:
             raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
-        if self.agent.update not in ("fast", "plain"):
-            raise ConfigError(f"agent.update must be 'fast' or 'plain', got {self.agent.update!r}")
-        if self.agent.bf16 and self.agent.update != "fast":
-            raise ConfigError("agent.bf16=true needs the fast update: set agent.update=fast")
-        if self.agent.alpha_update not in ("sgd", "adam"):
-            raise ConfigError(f"agent.alpha_update must be 'sgd' or 'adam', got {self.agent.alpha_update!r}")
-        if not 0.0 <= self.agent.her_ratio <= 1.0:
-            raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.agent.her_ratio}")
-        if self.agent.utd_ratio <= 0:
-            raise ConfigError(f"agent.utd_ratio must be positive, got {self.agent.utd_ratio}")
+        self.agent.validate()
         if self.aim.her_strategy not in ("future", "final", "episode", "random"):
             raise ConfigError(f"aim.her_strategy must be future, final, episode or random, got {self.aim.her_strategy!r}")
         if self.logger not in ("csv", "tensorboard"):

@@ -80,7 +80,7 @@ def _parser(description: str | None) -> argparse.ArgumentParser:
 
 def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | None = None, *, seeds, record=False,
               checkpoint="", skip_existing=False) -> list[Path]:
-    from pidcrl.train import train
+    from pidcrl.train import has_checkpoint, train
 
     overrides = list(args.overrides) + ([f"total_steps={args.steps}"] if args.steps is not None else [])
     out = []
@@ -92,8 +92,7 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
             print(f"skip {run_dir} (done)")
             out.append(run_dir / "eval.csv")
             continue
-        resume = ((args.resume or skip_existing) and not args.overwrite
-                  and any((run_dir / n).exists() for n in ("checkpoint.pt", "checkpoint.prev.pt")))
+        resume = (args.resume or skip_existing) and not args.overwrite and has_checkpoint(run_dir)
         if resume:
             print(f"resume {run_dir}")
         out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))

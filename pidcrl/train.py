@@ -16,26 +16,30 @@ import random
 import shutil
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 from torchrl.collectors import Collector
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
 from torchrl.record.loggers import get_logger
 
-from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.agent import SACAgent, make_aim, make_her_replay_buffer, make_sac_agent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
-from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
+from pidcrl.curricula import AgentNetworks, Curriculum, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
+from pidcrl.objectives import AIMLoss
 from pidcrl.report import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
-__all__ = ["train", "prepare_run_dir", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
+__all__ = ["train", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
            "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
@@ -45,6 +49,7 @@ STORED_KEYS = [
     ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
 ]
 CHECKPOINT_FORMAT = "pidcrl-agent-2"
+CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
 CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
@@ -79,8 +84,7 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
                           "continue it or --overwrite to replace it")
     run_dir.mkdir(parents=True, exist_ok=True)
     if overwrite:
-        for name in ("eval.csv", "curriculum.csv", "checkpoint.pt", "checkpoint.prev.pt", "summary.json",
-                     "success.png", "curriculum.png"):
+        for name in ("eval.csv", "curriculum.csv", *CHECKPOINTS, "summary.json", "success.png", "curriculum.png"):
             (run_dir / name).unlink(missing_ok=True)
         shutil.rmtree(run_dir / "dataset", ignore_errors=True)
         shutil.rmtree(run_dir / "logs", ignore_errors=True)
@@ -253,11 +257,19 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     return eval_path
 
 
+@dataclass
 class _RunParts:
     """The stateful pieces of a run, saved and restored together."""
 
-    def __init__(self, **parts):
-        self.__dict__.update(parts)
+    agent: SACAgent
+    aim_loss: AIMLoss
+    aim_optim: torch.optim.Optimizer
+    replay: ReplayBuffer
+    aim_buffer: ReplayBuffer
+    curriculum: Curriculum
+    goal_transform: CurriculumGoal
+    env: EnvBase
+    eval_env: EnvBase
 
     def state_dict(self) -> dict:
         agent = self.agent
@@ -320,6 +332,11 @@ def _load_buffer_state(buffer, state: dict) -> None:
     buffer._writer._cursor = state["cursor"]
 
 
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint that :func:`train` could resume from."""
+    return any((Path(run_dir) / name).exists() for name in CHECKPOINTS)
+
+
 def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> dict:
     """The newest readable checkpoint of a run: ``checkpoint.pt``, else (reported with a
     warning) ``checkpoint.prev.pt``.
@@ -335,7 +352,7 @@ def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> 
     if not (run_dir / "config.json").is_file():
         raise CheckpointError(f"{run_dir} holds no run to resume (no config.json); start it without --resume")
     errors = []
-    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+    for name in CHECKPOINTS:
         try:
             state = load_checkpoint(run_dir / name)
         except CheckpointError as err:
@@ -354,9 +371,10 @@ def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> 
 
 
 def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
-    saved, given = dict(saved), dict(given)
+    # through JSON, so tuples and lists (a config read back from config.json) compare equal
+    saved, given = json.loads(json.dumps(saved)), json.loads(json.dumps(given))
     saved.pop("total_steps"), given.pop("total_steps")
-    if json.loads(json.dumps(saved)) != json.loads(json.dumps(given)):
+    if saved != given:
         diff = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
         raise ConfigError(f"--resume with a config that differs from the run's in {run_dir} ({', '.join(diff)}); "
                           "resume without changing settings (only the step budget may change)")
@@ -406,9 +424,9 @@ def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig, run_dir: Path,
 def _save(run_dir: Path, cfg: TrainConfig, parts: _RunParts, step: int, counters: dict) -> None:
     """The whole run state to ``checkpoint.pt``, written atomically; the previous one is kept as
     ``checkpoint.prev.pt`` (the fallback if the newest is ever unreadable)."""
-    path = run_dir / "checkpoint.pt"
+    path = run_dir / CHECKPOINTS[0]
     state = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "step": step, "counters": dict(counters),
              **parts.state_dict()}
     if path.exists():
-        os.replace(path, run_dir / "checkpoint.prev.pt")
+        os.replace(path, run_dir / CHECKPOINTS[1])
     save_checkpoint(path, state)
