@@ -11,7 +11,8 @@ Prints, in one run:
     and with ``bf16=True``. Ratios are against pidcrl's plain path. The four are measured
     interleaved, in rounds, in one process (the median round is reported), so that a noisy,
     shared machine slows them alike;
-  * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16).
+  * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16;
+    the fast path also acts with ``FastActor``).
 
 Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-train]``.
 """
@@ -182,8 +183,11 @@ def main():
         actor = make_sac_agent(env16, spec).actor
         rows.append(("pidcrl PointUMaze, TorchRL stack x16 + 256x2 SAC actor", torchrl_steps(env16, 100_000 // q, actor)))
         env1 = make_env(spec, num_envs=1, seed=0)
+        agent1 = make_sac_agent(env1, spec)
         rows.append(("pidcrl PointUMaze, TorchRL stack x1 + 256x2 SAC actor",
-                     torchrl_steps(env1, 5_000 // q, make_sac_agent(env1, spec).actor)))
+                     torchrl_steps(env1, 5_000 // q, agent1.actor)))
+        rows.append(("pidcrl PointUMaze, TorchRL stack x1 + the same actor as FastActor",
+                     torchrl_steps(env1, 5_000 // q, agent1.policy)))
         for name, value in rows:
             print(f"  {name:58s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.data import HERReplayBuffer, LazyTensorStorage
 from torchrl.data.replay_buffers.her import _resolve_cursor
 from torchrl.envs import EnvBase
@@ -21,7 +21,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from pidcrl.mazes import MazeSpec
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
-from pidcrl.objectives import AIMLoss, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
+from pidcrl.objectives import AIMLoss, FastActor, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
 from pidcrl.overrides import ConfigError
 
 __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_replay_buffer", "make_aim", "success_reward"]
@@ -143,6 +143,13 @@ class SACAgent:
     config: SACConfig
     num_updates: int = field(default=0)
     fast: FastSACUpdate | None = field(default=None, repr=False)
+    policy: TensorDictModuleBase | None = field(default=None, repr=False)
+    """What acts (collection, evaluation): :class:`~pidcrl.objectives.FastActor` on the fast
+    path, else :attr:`actor`. Both write the same actions from the same weights."""
+
+    def __post_init__(self):
+        if self.policy is None:
+            self.policy = self.actor
 
     def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """One SAC update on a batch whose ``("next", "reward")`` is already the training reward.
@@ -237,6 +244,7 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
             target_updater=target_updater, alpha_update=cfg.alpha_update, alpha_lr=cfg.alpha_lr,
             min_alpha=cfg.min_alpha, max_alpha=cfg.max_alpha, bf16=cfg.bf16,
         )
+        agent.policy = FastActor(loss)
     return agent
 
 

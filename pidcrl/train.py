@@ -164,7 +164,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     frames_per_batch = cfg.num_envs * spec.horizon
     collector = Collector(
         env,
-        agent.actor,
+        agent.policy,
         frames_per_batch=frames_per_batch,
         total_frames=max(cfg.total_steps - collected, frames_per_batch),
         init_random_frames=max(cfg.agent.init_random_frames - collected, 0),
@@ -223,7 +223,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
 
         while collected >= counters["next_eval"]:
-            result = evaluate(eval_env, agent.actor, max_steps=spec.horizon)
+            result = evaluate(eval_env, agent.policy, max_steps=spec.horizon)
             counters["last_success"] = result["success_rate"]
             row = {"step": counters["next_eval"], **result, "train_success": episode_success.float().mean().item(),
                    "wall_time_s": round(time.perf_counter() - start, 3)}

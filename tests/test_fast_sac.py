@@ -1,14 +1,16 @@
 """The fast SAC update against torchrl's ``SACLoss`` path (``SACConfig.update="plain"``)."""
 
+import contextlib
 import copy
 
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from pidcrl.agent import SACConfig, make_her_replay_buffer, make_sac_agent
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
-from pidcrl.objectives import FastSACUpdate, sac_batch
+from pidcrl.objectives import FastActor, FastSACUpdate, sac_batch
 from pidcrl.train import STORED_KEYS
 
 SPEC = get_maze("PointUMaze")
@@ -132,3 +134,80 @@ def test_config_checks_and_batch_checks():
     batch.set("priority_weight", torch.ones(32))
     with pytest.raises(ValueError, match="priority_weight"):
         sac_batch(batch)
+
+
+# -- FastActor: the acting twin of the torchrl actor ------------------------------------------
+
+
+def _perturbed_agent(**cfg):
+    """An agent whose actor is away from its initialisation (saturating some actions)."""
+    env, agent = _agent(**cfg)
+    with torch.no_grad():
+        for p in agent.loss.actor_network_params.flatten_keys().values():
+            p.add_(torch.randn_like(p) * 0.05)
+    return env, agent
+
+
+@pytest.mark.parametrize("mode", [ExplorationType.RANDOM, ExplorationType.DETERMINISTIC, None],
+                         ids=["random", "deterministic", "default"])
+@pytest.mark.parametrize("size", [DEFAULT, PAPER], ids=["default", "paper"])
+def test_fast_actor_acts_as_the_torchrl_actor(mode, size):
+    env, agent = _perturbed_agent(**size)
+    assert isinstance(agent.policy, FastActor)
+    td = env.reset()
+    ctx = set_exploration_type(mode) if mode is not None else contextlib.nullcontext()
+    with ctx, torch.no_grad():
+        torch.manual_seed(3)
+        expected = agent.actor(td.clone())["action"]
+        torch.manual_seed(3)
+        got = agent.policy(td.clone())
+        torch.manual_seed(4)
+        again = agent.policy(td.clone())["action"]
+    torch.testing.assert_close(got["action"], expected, atol=0.0, rtol=0.0)
+    assert got.get("action_log_prob", None) is None  # acting writes the action only
+    assert env.full_action_spec["action"].is_in(got["action"])
+    assert torch.equal(again, got["action"]) is (mode is not ExplorationType.RANDOM)  # only RANDOM samples
+
+
+def test_fast_actor_in_a_rollout_and_a_collector():
+    """Same rollouts as the torchrl actor, by env.rollout (deterministic) and by a collector
+    (random exploration), on a single env."""
+    from torchrl.collectors import Collector
+
+    env, agent = _perturbed_agent(**DEFAULT)
+    rollouts = []
+    for policy in (agent.actor, agent.policy):
+        env.set_seed(0)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollouts.append(env.rollout(20, policy, break_when_any_done=False))
+    torch.testing.assert_close(rollouts[1]["next", "observation"], rollouts[0]["next", "observation"], atol=0, rtol=0)
+
+    single = make_env(SPEC, num_envs=1, seed=0)
+    collected = []
+    for policy in (agent.actor, agent.policy):
+        single.set_seed(0)
+        torch.manual_seed(7)
+        collector = Collector(single, policy, frames_per_batch=20, total_frames=40, auto_register_policy_transforms=False)
+        collected.append(torch.cat([d["action"] for d in collector]))
+        collector.shutdown()
+    torch.testing.assert_close(collected[1], collected[0], atol=0, rtol=0)
+
+
+def test_fast_actor_follows_updates_and_checkpoint_loads():
+    env, a = _perturbed_agent(**DEFAULT)
+    _, b = _agent(**DEFAULT)
+    td = env.reset()
+    before = b.policy(td.clone())["action"]
+    b.loss.load_state_dict(copy.deepcopy(a.loss.state_dict()))
+    after = b.policy(td.clone())["action"]
+    assert not torch.equal(after, before)
+    torch.testing.assert_close(after, a.policy(td.clone())["action"], atol=0, rtol=0)
+    batch = _batches(env, a, 1, 256)[0]
+    a.update(batch)  # a full step: the actor moves, and so does what acts
+    with torch.no_grad():
+        torch.testing.assert_close(a.policy(td.clone())["action"], a.actor(td.clone())["action"], atol=0, rtol=0)
+
+
+def test_plain_path_acts_with_the_torchrl_actor():
+    _, agent = _agent(update="plain", **DEFAULT)
+    assert agent.policy is agent.actor

@@ -37,7 +37,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule
+from tensordict.nn import InteractionType, ProbabilisticTensorDictModule, TensorDictModuleBase, interaction_type
 from torch import nn
 from torchrl.modules import TanhNormal
 from torchrl.modules.distributions.utils import safetanh_noeps
@@ -45,7 +45,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, InputScaler
 
-__all__ = ["SACBatch", "FastSACUpdate", "sac_batch", "sgd_alpha_step"]
+__all__ = ["SACBatch", "FastActor", "FastSACUpdate", "sac_batch", "sgd_alpha_step"]
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 _LOG_2 = math.log(2.0)
@@ -146,6 +146,59 @@ def _only(modules, cls):
     return found[0]
 
 
+def _actor_parts(loss: SACLoss) -> tuple[GoalConditionedMLP, list[tuple[torch.Tensor, torch.Tensor]], tuple[float, float]]:
+    """The actor's MLP, its ``(weight, bias)`` layers in the loss's parameter container and the
+    log-std bounds of its head, after checking that it is the supported actor."""
+    modules = list(loss.actor_network.modules())
+    mlp = _only(modules, GoalConditionedMLP)
+    head = _only(modules, BoundedLogStdNormalParams)
+    dist = _only(modules, ProbabilisticTensorDictModule)
+    kw = dist.distribution_kwargs
+    if (dist.distribution_class is not TanhNormal or kw.get("low", -1.0) != -1.0 or kw.get("high", 1.0) != 1.0
+            or kw.get("tanh_loc", False) or not kw.get("safe_tanh", True)):
+        raise ValueError("the fast path implements TanhNormal(low=-1, high=1) with safe tanh")
+    return mlp, _linear_layers(loss.actor_network_params, mlp), (head.log_std_min, head.log_std_max)
+
+
+class FastActor(TensorDictModuleBase):
+    """The SAC actor for acting (collection and evaluation), on plain tensors.
+
+    It reads the weights the loss trains (``loss.actor_network_params``, so updates and
+    checkpoint loads reach it) and writes the same ``"action"`` as the torchrl actor: under
+    ``ExplorationType.RANDOM`` (a collector's default) the ``TanhNormal`` draw, with the same
+    normal noise from the same generator; otherwise (the actor's default, and evaluation's
+    ``DETERMINISTIC``) its deterministic sample ``tanh(loc)``. It skips what acting does not
+    need: the distribution object, the TensorDict round trips of the actor's submodules and the
+    log-probability (its ``loc``, ``scale`` and ``action_log_prob`` outputs are not written).
+    At batch size 1 that is 0.49 ms -> about 0.1 ms a step (``docs/benchmarks.md``).
+
+    Args:
+        loss: the ``SACLoss`` whose actor is acted with (as :class:`FastSACUpdate` supports).
+    """
+
+    in_keys = ["observation", "desired_goal"]
+    out_keys = ["action"]
+
+    def __init__(self, loss: SACLoss):
+        super().__init__()
+        mlp, self._layers, (self._log_std_min, self._log_std_max) = _actor_parts(loss)
+        self._inputs = _Inputs(mlp)
+        if len(self._inputs.spec) != 2:
+            raise ValueError("the actor reads (observation, desired_goal)")
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        h = torch.cat(self._inputs(tensordict.get("observation"), tensordict.get("desired_goal")), -1)
+        for w, b in self._layers[:-1]:
+            h = F.linear(h, w, b).relu_()
+        loc, log_std = F.linear(h, *self._layers[-1]).chunk(2, dim=-1)
+        if (interaction_type() or InteractionType.DETERMINISTIC) is InteractionType.RANDOM:
+            log_std = self._log_std_min + 0.5 * (self._log_std_max - self._log_std_min) * (torch.tanh(log_std) + 1)
+            loc = loc + torch.empty_like(loc).normal_() * log_std.exp()  # Normal.rsample's draw
+        tensordict.set("action", safetanh_noeps(loc))
+        return tensordict
+
+
 class FastSACUpdate:
     """One SAC update (critic-only or full) on plain tensors, with ``SACLoss``'s semantics.
 
@@ -186,18 +239,9 @@ class FastSACUpdate:
         self.alpha_update, self.alpha_lr, self.min_alpha, self.max_alpha = alpha_update, alpha_lr, min_alpha, max_alpha
         self.bf16 = bf16
 
-        actor_modules = list(loss.actor_network.modules())
-        actor_mlp = _only(actor_modules, GoalConditionedMLP)
-        head = _only(actor_modules, BoundedLogStdNormalParams)
-        self.log_std_min, self.log_std_max = head.log_std_min, head.log_std_max
-        dist = _only(actor_modules, ProbabilisticTensorDictModule)
-        kw = dist.distribution_kwargs
-        if (dist.distribution_class is not TanhNormal or kw.get("low", -1.0) != -1.0 or kw.get("high", 1.0) != 1.0
-                or kw.get("tanh_loc", False) or not kw.get("safe_tanh", True)):
-            raise ValueError("FastSACUpdate implements TanhNormal(low=-1, high=1) with safe tanh")
+        actor_mlp, self.actor_layers, (self.log_std_min, self.log_std_max) = _actor_parts(loss)
         q_mlp = _only(loss.qvalue_network.modules(), GoalConditionedMLP)
 
-        self.actor_layers = _linear_layers(loss.actor_network_params, actor_mlp)
         self.q_layers = _linear_layers(loss.qvalue_network_params, q_mlp)
         self.target_q_layers = _linear_layers(loss.target_qvalue_network_params, q_mlp)
         if self.q_layers[-1][0].shape[-2] != 1:
