@@ -40,11 +40,16 @@ class Recipe:
         agent: the RL settings every phase shares (maze, budget, SAC, AIM, ...).
         palette: the Palette settings.
         teacher_seed: seed of the recording teacher run.
+        palette_until_teacher_success: train Palette on the teacher's episodes up to its first
+            evaluation at success 1.0 (``PaletteConfig.max_step``; all of them when it never
+            got there or ``max_step`` is set). The curriculum is in those episodes; after it,
+            the recording is of a solved task.
     """
 
     agent: TrainConfig
     palette: PaletteConfig = field(default_factory=PaletteConfig)
     teacher_seed: int = 0
+    palette_until_teacher_success: bool = False
 
     @property
     def maze(self) -> str:
@@ -111,6 +116,13 @@ def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> 
     if not (data / "meta.json").exists():
         raise ConfigError(f"no teacher dataset at {data}: run the `teacher` phase first (or `pipeline`)")
     cfg = apply_overrides(PaletteConfig.from_dict(recipe.palette.to_dict()), args.palette_overrides).validate()
+    if recipe.palette_until_teacher_success and cfg.max_step == 0:
+        from pidcrl.report import steps_to_success
+
+        eval_csv = data.parent / "eval.csv"
+        cfg.max_step = int(steps_to_success(eval_csv) or 0) if eval_csv.exists() else 0
+        print(f"palette: the teacher's episodes up to step {cfg.max_step}" if cfg.max_step else
+              "palette: the teacher never reached success 1.0: all of its episodes")
     path = train_palette(cfg, data, out, overwrite=args.overwrite, progress=not args.no_progress,
                          resume=(out / "checkpoint.pt").exists() and not args.overwrite and skip_existing)
     print(f"wrote {path}")

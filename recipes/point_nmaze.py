@@ -24,6 +24,9 @@ RECIPE = Recipe(
     agent=TrainConfig(maze="PointNMaze", total_steps=300_000, eval_every=10_000, aim=AIMConfig(penalty_coef=25.0),
                       pidcrl=PIDCRLConfig(selector="average")),
     palette=PaletteConfig(resolution=32, steps=3000),
+    # the teacher converges long before this budget ends: Palette learns the curriculum from the
+    # episodes before its first success (PaletteConfig.max_step)
+    palette_until_teacher_success=True,
 )
 
 if __name__ == "__main__":

@@ -24,6 +24,9 @@ RECIPE = Recipe(
     agent=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=10_000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
                       pidcrl=PIDCRLConfig(selector="q")),
     palette=PaletteConfig(resolution=32, steps=3000),
+    # the teacher converges long before this budget ends: Palette learns the curriculum from the
+    # episodes before its first success (PaletteConfig.max_step)
+    palette_until_teacher_success=True,
 )
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from tensordict import TensorDict
 from pidcrl.dataset import load_trajectories
 from pidcrl.image import MarkerStatus, to_uint8
 from pidcrl.palette.model import Palette, SamplerConfig, load_palette
-from pidcrl.palette.train import split_episodes
+from pidcrl.palette.train import select_episodes, split_episodes
 
 __all__ = ["evaluate_palette", "save_palette_grid", "write_palette_eval", "held_out_episodes"]
 
@@ -136,6 +136,7 @@ def held_out_episodes(palette: Palette, data: str | Path) -> TensorDict:
     dataset = load_trajectories(data)
     if dataset["meta"]["maze"] != palette.spec.name:
         raise ValueError(f"{data} is a {dataset['meta']['maze']} recording, the model is for {palette.spec.name}")
+    dataset = select_episodes(dataset, palette.config.max_step)  # the held-out episodes of its training
     _, held = split_episodes(dataset.shape[0], palette.config.holdout_fraction)
     if len(held) == 0:
         raise ValueError(f"the model was trained on every episode of {data} (holdout_fraction=0): nothing held out")

@@ -113,6 +113,13 @@ class PaletteConfig:
         ema_decay: decay of the EMA weights used for sampling, with warm-up
             ``min(ema_decay, (1 + n) / (10 + n))``.
         holdout_fraction: last fraction of the recorded episodes kept out of training (evaluation).
+        max_step: train (and evaluate) on the episodes recorded up to this env step only (0: all).
+            A teacher that keeps running after it has converged records mostly episodes that end
+            on the final goal, whose next goal is that same goal: on PointNMaze (teacher at
+            success 1.0 from 70k of 200k steps) the model learned to put the marker where the
+            trajectory ends, and PIDCRL's goals never moved past the agent's reach
+            (``docs/results.md``). The recipes' ``palette_until_teacher_success`` sets it to
+            the teacher's first evaluation at success 1.0.
         checkpoint_every: steps between resumable checkpoints.
         seed: seed of the data order, masks, noise and initial weights.
         num_threads: torch threads.
@@ -136,6 +143,7 @@ class PaletteConfig:
     marker_weight: float = 5.0
     ema_decay: float = 0.999
     holdout_fraction: float = 0.1
+    max_step: int = 0
     checkpoint_every: int = 500
     seed: int = 0
     num_threads: int = 2
@@ -153,6 +161,8 @@ class PaletteConfig:
             raise ConfigError(f"resolution={self.resolution} must be a positive multiple of {max(d, 8)} "
                               f"(the UNet halves the image {len(self.unet.channel_mult) - 1} times and the "
                               f"geometry rounds sides to multiples of 8); try {max(8, 8 * round(self.resolution / 8))}")
+        if self.max_step < 0:
+            raise ConfigError(f"max_step must be >= 0 (0: every recorded episode), got {self.max_step}")
         for key in ("steps", "batch_size", "checkpoint_every", "num_threads"):
             if getattr(self, key) <= 0:
                 raise ConfigError(f"{key} must be positive, got {getattr(self, key)}")

@@ -35,7 +35,22 @@ from pidcrl.overrides import ConfigError
 from pidcrl.palette.diffusion import palette_loss
 from pidcrl.palette.model import Palette, PaletteConfig, use_bf16
 
-__all__ = ["train_palette", "split_episodes", "training_batch"]
+__all__ = ["train_palette", "select_episodes", "split_episodes", "training_batch"]
+
+
+def select_episodes(dataset: TensorDict, max_step: int) -> TensorDict:
+    """The episodes recorded up to env step ``max_step`` (all of them for 0).
+
+    Raises:
+        ConfigError: if no episode is that early.
+    """
+    if max_step == 0:
+        return dataset
+    kept = dataset[dataset["step"] <= max_step]
+    if kept.shape[0] == 0:
+        raise ConfigError(f"max_step={max_step}: the dataset's first episode ends at step "
+                          f"{int(dataset['step'].min()) if dataset.shape[0] else 0}; raise max_step or set it to 0 (all)")
+    return kept
 
 
 def split_episodes(num_episodes: int, holdout_fraction: float) -> tuple[Tensor, Tensor]:
@@ -115,6 +130,7 @@ def train_palette(
     dataset = load_trajectories(data)
     meta = dataset["meta"]
     spec = get_maze(meta["maze"])
+    dataset = select_episodes(dataset, cfg.max_step)
     train_idx, _ = split_episodes(dataset.shape[0], cfg.holdout_fraction)
     if len(train_idx) == 0:
         raise ConfigError(f"{data} holds {dataset.shape[0]} episodes: nothing left to train on")
