@@ -22,7 +22,7 @@ from pidcrl.palette import (
     palette_loss,
 )
 from pidcrl.palette.diffusion import ddim_timesteps
-from pidcrl.palette.train import split_episodes, train_palette, training_batch
+from pidcrl.palette.train import select_episodes, split_episodes, train_palette, training_batch
 
 U = MAZES["PointUMaze"]
 TINY_UNET = dict(base_channels=8, channel_mult=(1, 2), groups=4, attention_heads=2)
@@ -181,6 +181,42 @@ def test_split_is_spread_and_disjoint():
     assert len(held) == 10 and len(train) == 90 and not set(train.tolist()) & set(held.tolist())
     assert held.min() < 20 and held.max() > 80
     assert len(split_episodes(5, 0.0)[1]) == 0
+
+
+def test_max_step_selects_the_early_episodes(tmp_path):
+    path = tmp_path / "d"
+    with TrajectoryRecorder(path, maze=U.name, seed=0, horizon=4) as rec:
+        for step in (100, 200, 300):
+            rec.append(positions=torch.zeros(2, 5, 2), goals=torch.zeros(2, 2), next_goals=torch.zeros(2, 2), step=step)
+    data = load_trajectories(path)
+    assert select_episodes(data, 0).shape[0] == 6  # 0: all
+    early = select_episodes(data, 250)
+    assert early.shape[0] == 4 and early["step"].max() == 200 and early["meta"]["maze"] == U.name
+    with pytest.raises(ConfigError, match="first episode ends at step 100; raise max_step"):
+        select_episodes(data, 50)
+    with pytest.raises(ConfigError, match="max_step must be >= 0"):
+        tiny_config(max_step=-1).validate()
+
+
+def test_recipe_trains_palette_until_the_teacher_first_succeeds(tmp_path, monkeypatch):
+    """``palette_until_teacher_success`` reads the teacher's eval.csv: max_step = its first
+    evaluation at success 1.0, or every episode when there is none."""
+    from pidcrl.config import TrainConfig
+    from pidcrl.palette import train as palette_train
+    from pidcrl.recipe import Recipe, run_recipe
+
+    teacher = tmp_path / "root" / "teacher" / "seed0"
+    line_dataset(teacher / "dataset")
+    seen = []
+    monkeypatch.setattr(palette_train, "train_palette", lambda cfg, data, out, **kw: seen.append(cfg.max_step) or out)
+    recipe = Recipe(agent=TrainConfig(), palette=tiny_config(), palette_until_teacher_success=True)
+    for rows, expected in ((["1000,0.5", "2000,1.0", "3000,1.0"], 2000), (["1000,0.5"], 0)):
+        (teacher / "eval.csv").write_text("step,success_rate\n" + "\n".join(rows) + "\n")
+        run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress"])
+        assert seen[-1] == expected
+    recipe.palette_until_teacher_success = False
+    run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress"])
+    assert seen[-1] == 0
 
 
 def test_training_batch_marks_next_goal_inside_mask(tmp_path):
