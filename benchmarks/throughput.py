@@ -14,7 +14,7 @@ Prints, in one run:
   * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16;
     the fast path also acts with ``FastActor``).
 
-Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-train]``.
+Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-updates] [--skip-train]``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import pidcrl  # noqa: F401
 from pidcrl.agent import SACConfig, make_aim, make_her_replay_buffer, make_sac_agent
@@ -160,6 +161,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     parser.add_argument("--skip-env", action="store_true", help="skip the env steps/s section")
+    parser.add_argument("--skip-updates", action="store_true", help="skip the updates/s section")
     parser.add_argument("--skip-train", action="store_true", help="skip the whole training runs")
     args = parser.parse_args()
     q = 10 if args.quick else 1
@@ -189,11 +191,19 @@ def main():
         rows.append(("pidcrl PointUMaze, TorchRL stack x1 + the same actor as FastActor",
                      torchrl_steps(env1, 5_000 // q, agent1.policy)))
         for name, value in rows:
-            print(f"  {name:58s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
+            print(f"  {name:66s} {value:10.0f}  ({value / base:5.2f}x gymnasium-robotics raw)")
+        td = env1.reset()
+        with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # as a collector acts
+            calls = 2_000 // q
+            torchrl_ms, fast_ms = (1e3 / timed(lambda m, p=p: [p(td.clone(False)) for _ in range(m)], calls)
+                                   for p in (agent1.actor, agent1.policy))
+        print(f"  batch-1 action, RANDOM: torchrl actor {torchrl_ms:.3f} ms, FastActor {fast_ms:.3f} ms "
+              f"({torchrl_ms / fast_ms:.2f}x)")
 
-    print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch; interleaved, median of 5 rounds) ==")
-    sizes = (("default 2x256, batch 256", dict(), 600 // q),
+    sizes = () if args.skip_updates else (("default 2x256, batch 256", dict(), 600 // q),
              ("paper 3x512, batch 512", dict(hidden=(512, 512, 512), batch_size=512), 150 // q))
+    if sizes:
+        print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch; interleaved, median of 5 rounds) ==")
     for label, size, n in sizes:
         for threads in (1, 2):
             torch.set_num_threads(threads)
