@@ -42,7 +42,8 @@ class Recipe:
         teacher_seed: seed of the recording teacher run.
         palette_until_teacher_success: train Palette on the teacher's episodes up to its first
             evaluation at success 1.0 (``PaletteConfig.max_step``; all of them when it never
-            got there or ``max_step`` is set). The curriculum is in those episodes; after it,
+            got there; ``--palette-set max_step=N`` overrides it, 0 for all). The curriculum is
+            in those episodes; after it,
             the recording is of a solved task.
     """
 
@@ -116,7 +117,8 @@ def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> 
     if not (data / "meta.json").exists():
         raise ConfigError(f"no teacher dataset at {data}: run the `teacher` phase first (or `pipeline`)")
     cfg = apply_overrides(PaletteConfig.from_dict(recipe.palette.to_dict()), args.palette_overrides).validate()
-    if recipe.palette_until_teacher_success and cfg.max_step == 0:
+    explicit = any(o.split("=", 1)[0].strip() == "max_step" for o in args.palette_overrides)
+    if recipe.palette_until_teacher_success and not explicit:  # an explicit --palette-set max_step=... wins
         from pidcrl.report import steps_to_success
 
         eval_csv = data.parent / "eval.csv"

@@ -214,6 +214,9 @@ def test_recipe_trains_palette_until_the_teacher_first_succeeds(tmp_path, monkey
         (teacher / "eval.csv").write_text("step,success_rate\n" + "\n".join(rows) + "\n")
         run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress"])
         assert seen[-1] == expected
+    (teacher / "eval.csv").write_text("step,success_rate\n2000,1.0\n")
+    run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress", "--palette-set", "max_step=0"])
+    assert seen[-1] == 0  # an explicit max_step wins: 0 is every episode
     recipe.palette_until_teacher_success = False
     run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress"])
     assert seen[-1] == 0
