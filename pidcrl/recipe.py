@@ -43,8 +43,7 @@ class Recipe:
         palette_until_teacher_success: train Palette on the teacher's episodes up to its first
             evaluation at success 1.0 (``PaletteConfig.max_step``; all of them when it never
             got there; ``--palette-set max_step=N`` overrides it, 0 for all). The curriculum is
-            in those episodes; after it,
-            the recording is of a solved task.
+            in those episodes; after it, the recording is of a solved task.
     """
 
     agent: TrainConfig
@@ -116,15 +115,16 @@ def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> 
     data = root / "teacher" / f"seed{recipe.teacher_seed}" / "dataset"
     if not (data / "meta.json").exists():
         raise ConfigError(f"no teacher dataset at {data}: run the `teacher` phase first (or `pipeline`)")
-    cfg = apply_overrides(PaletteConfig.from_dict(recipe.palette.to_dict()), args.palette_overrides).validate()
-    explicit = any(o.split("=", 1)[0].strip() == "max_step" for o in args.palette_overrides)
-    if recipe.palette_until_teacher_success and not explicit:  # an explicit --palette-set max_step=... wins
+    base = PaletteConfig.from_dict(recipe.palette.to_dict())
+    if recipe.palette_until_teacher_success:  # the recipe's default; --palette-set max_step=... is applied over it
         from pidcrl.report import steps_to_success
 
         eval_csv = data.parent / "eval.csv"
-        cfg.max_step = int(steps_to_success(eval_csv) or 0) if eval_csv.exists() else 0
+        base.max_step = int(steps_to_success(eval_csv) or 0) if eval_csv.exists() else 0
+    cfg = apply_overrides(base, args.palette_overrides).validate()
+    if recipe.palette_until_teacher_success:
         print(f"palette: the teacher's episodes up to step {cfg.max_step}" if cfg.max_step else
-              "palette: the teacher never reached success 1.0: all of its episodes")
+              "palette: all of the teacher's episodes (it never reached success 1.0, or max_step=0 was set)")
     path = train_palette(cfg, data, out, overwrite=args.overwrite, progress=not args.no_progress,
                          resume=(out / "checkpoint.pt").exists() and not args.overwrite and skip_existing)
     print(f"wrote {path}")

@@ -146,9 +146,10 @@ def _only(modules, cls):
     return found[0]
 
 
-def _actor_parts(loss: SACLoss) -> tuple[GoalConditionedMLP, list[tuple[torch.Tensor, torch.Tensor]], tuple[float, float]]:
-    """The actor's MLP, its ``(weight, bias)`` layers in the loss's parameter container and the
-    log-std bounds of its head, after checking that it is the supported actor."""
+def _actor_parts(loss: SACLoss) -> tuple[GoalConditionedMLP, list[tuple[torch.Tensor, torch.Tensor]],
+                                         BoundedLogStdNormalParams]:
+    """The actor's MLP, its ``(weight, bias)`` layers in the loss's parameter container and its
+    (parameter-free) ``(loc, scale)`` head, after checking that it is the supported actor."""
     modules = list(loss.actor_network.modules())
     mlp = _only(modules, GoalConditionedMLP)
     head = _only(modules, BoundedLogStdNormalParams)
@@ -157,7 +158,7 @@ def _actor_parts(loss: SACLoss) -> tuple[GoalConditionedMLP, list[tuple[torch.Te
     if (dist.distribution_class is not TanhNormal or kw.get("low", -1.0) != -1.0 or kw.get("high", 1.0) != 1.0
             or kw.get("tanh_loc", False) or not kw.get("safe_tanh", True)):
         raise ValueError("the fast path implements TanhNormal(low=-1, high=1) with safe tanh")
-    return mlp, _linear_layers(loss.actor_network_params, mlp), (head.log_std_min, head.log_std_max)
+    return mlp, _linear_layers(loss.actor_network_params, mlp), head
 
 
 class FastActor(TensorDictModuleBase):
@@ -170,7 +171,7 @@ class FastActor(TensorDictModuleBase):
     ``DETERMINISTIC``) its deterministic sample ``tanh(loc)``. It skips what acting does not
     need: the distribution object, the TensorDict round trips of the actor's submodules and the
     log-probability (its ``loc``, ``scale`` and ``action_log_prob`` outputs are not written).
-    At batch size 1 that is 0.49 ms -> about 0.1 ms a step (``docs/benchmarks.md``).
+    A batch-1 action measured 0.42 -> 0.12 ms of CPU time (``docs/benchmarks.md`` section 1c).
 
     Args:
         loss: the ``SACLoss`` whose actor is acted with (as :class:`FastSACUpdate` supports).
@@ -181,7 +182,7 @@ class FastActor(TensorDictModuleBase):
 
     def __init__(self, loss: SACLoss):
         super().__init__()
-        mlp, self._layers, (self._log_std_min, self._log_std_max) = _actor_parts(loss)
+        mlp, self._layers, self._head = _actor_parts(loss)
         self._inputs = _Inputs(mlp)
         if len(self._inputs.spec) != 2:
             raise ValueError("the actor reads (observation, desired_goal)")
@@ -191,11 +192,13 @@ class FastActor(TensorDictModuleBase):
         h = torch.cat(self._inputs(tensordict.get("observation"), tensordict.get("desired_goal")), -1)
         for w, b in self._layers[:-1]:
             h = F.linear(h, w, b).relu_()
-        loc, log_std = F.linear(h, *self._layers[-1]).chunk(2, dim=-1)
+        out = F.linear(h, *self._layers[-1])
         if (interaction_type() or InteractionType.DETERMINISTIC) is InteractionType.RANDOM:
-            log_std = self._log_std_min + 0.5 * (self._log_std_max - self._log_std_min) * (torch.tanh(log_std) + 1)
-            loc = loc + torch.empty_like(loc).normal_() * log_std.exp()  # Normal.rsample's draw
-        tensordict.set("action", safetanh_noeps(loc))
+            loc, scale = self._head(out)
+            x = loc + torch.empty_like(loc).normal_() * scale  # Normal.rsample's draw
+        else:
+            x = out.chunk(2, dim=-1)[0]  # the deterministic sample needs no scale
+        tensordict.set("action", safetanh_noeps(x))
         return tensordict
 
 
@@ -239,7 +242,7 @@ class FastSACUpdate:
         self.alpha_update, self.alpha_lr, self.min_alpha, self.max_alpha = alpha_update, alpha_lr, min_alpha, max_alpha
         self.bf16 = bf16
 
-        actor_mlp, self.actor_layers, (self.log_std_min, self.log_std_max) = _actor_parts(loss)
+        actor_mlp, self.actor_layers, self.actor_head = _actor_parts(loss)
         q_mlp = _only(loss.qvalue_network.modules(), GoalConditionedMLP)
 
         self.q_layers = _linear_layers(loss.qvalue_network_params, q_mlp)
@@ -275,9 +278,7 @@ class FastSACUpdate:
             if low and i == 0:
                 h = h.to(torch.bfloat16)
         w, b = layers[-1]
-        loc, log_std = F.linear(h.float() if low else h, w, b).chunk(2, dim=-1)  # fp32 output layer
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
-        return loc, log_std.exp()
+        return self.actor_head(F.linear(h.float() if low else h, w, b))  # fp32 output layer
 
     def _twin_q(self, x: torch.Tensor, layers) -> torch.Tensor:
         """``[2, B]`` values of both Q-nets at the scaled inputs ``x`` (``[B, in]``): one batched
