@@ -5,14 +5,14 @@ Prints, in one run:
     beside gymnasium-robotics' PointMaze_UMaze-v3 (raw and through the same TorchRL stack);
   * SAC updates/s at the default and the paper sizes, with 1 and 2 threads, of: the plain
     torchrl pattern (one buffer sample and the full SACLoss every update, per-tensor Adam);
-    pidcrl's plain path (``SACConfig(update="plain")``: one buffer call for many batches,
-    critic-only steps between actor steps, fused Adam, denormals flushed, SACLoss on the batch
-    TensorDict); and the same schedule through ``FastSACUpdate`` (``update="fast"``), in fp32
-    and with ``bf16=True``. Ratios are against pidcrl's plain path. The four are measured
+    pidcrl's plain path (``SACConfig(update="plain")``: one buffer call and one reward pass for
+    many batches (``pidcrl.train.training_batches``), critic-only steps between actor steps,
+    fused Adam, denormals flushed, SACLoss on the batch TensorDict); and the same schedule
+    through ``FastSACUpdate`` (``update="fast"``), in fp32 and with ``bf16=True``. Ratios are against pidcrl's plain path. The four are measured
     interleaved, in rounds, in one process (the median round is reported), so that a noisy,
     shared machine slows them alike;
-  * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16;
-    the fast path also acts with ``FastActor``).
+  * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16,
+    1 and 2 learner threads; the fast path also acts with ``FastActor``).
 
 Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-updates] [--skip-train]``.
 """
@@ -35,7 +35,7 @@ from pidcrl.config import TrainConfig
 from pidcrl.envs import PointMazeVectorEnv
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
-from pidcrl.train import STORED_KEYS, sample_batches, train
+from pidcrl.train import STORED_KEYS, train, training_batches
 
 
 def timed(fn, n):
@@ -120,14 +120,16 @@ def torchrl_pattern(cfg, spec):
 
 
 def pidcrl_updates(cfg, spec):
-    """``SACAgent.update`` as the training loop runs it (one buffer call, denormals flushed)."""
+    """``SACAgent.update`` as the training loop runs it (one buffer call and one AIM reward pass
+    for all the batches, success marked terminal, denormals flushed)."""
     agent, rb, aim = learner(cfg, spec)
 
     def run(m):
         torch.set_flush_denormal(True)
         try:
-            for batch in sample_batches(rb, m, cfg.batch_size):
-                agent.update(aim.reward(batch))
+            for batch in training_batches(rb, m, batch_size=cfg.batch_size, aim_loss=aim,
+                                          success_threshold=spec.distance_threshold):
+                agent.update(batch)
         finally:
             torch.set_flush_denormal(False)
     return run
@@ -148,9 +150,10 @@ def interleaved(runners, n, rounds=5):
     return {name: statistics.median(r) for name, r in rates.items()}
 
 
-def training_steps(agent_cfg: SACConfig, total_steps: int) -> float:
-    """Env steps/s of a whole ``pidcrl.train.train`` run (collection, AIM, SAC updates, evals)."""
-    cfg = TrainConfig(total_steps=total_steps, num_threads=1, checkpoint_every=0, agent=agent_cfg)
+def training_steps(agent_cfg: SACConfig, total_steps: int, threads: int = 1) -> float:
+    """Env steps/s of a whole ``pidcrl.train.train`` run (collection, AIM, SAC updates, evals),
+    with ``threads`` learner threads (``TrainConfig.num_threads``; acting uses one)."""
+    cfg = TrainConfig(total_steps=total_steps, num_threads=threads, checkpoint_every=0, agent=agent_cfg)
     with tempfile.TemporaryDirectory() as run_dir:
         t = time.perf_counter()
         train(cfg, run_dir, progress=False)
@@ -203,7 +206,7 @@ def main():
     sizes = () if args.skip_updates else (("default 2x256, batch 256", dict(), 600 // q),
              ("paper 3x512, batch 512", dict(hidden=(512, 512, 512), batch_size=512), 150 // q))
     if sizes:
-        print("== SAC + HER + AIM updates/s (twin Q, AIM reward per batch; interleaved, median of 5 rounds) ==")
+        print("== SAC + HER + AIM updates/s (twin Q, AIM reward of every transition; interleaved, median of 5 rounds) ==")
     for label, size, n in sizes:
         for threads in (1, 2):
             torch.set_num_threads(threads)
@@ -221,12 +224,14 @@ def main():
     if not args.skip_train:
         steps = 3000 // q
         print(f"== whole training runs: env steps/s (pidcrl.train.train, PointUMaze, no curriculum, {steps} steps, "
-              f"{min(1000, steps // 3)} random, 1 learner thread) ==")
-        rates = {}
-        for name, kw in (("plain", dict(update="plain")), ("fast", dict(update="fast")),
-                         ("fast bf16", dict(update="fast", bf16=True))):
-            rates[name] = training_steps(SACConfig(init_random_frames=min(1000, steps // 3), **kw), steps)
-            print(f"  {name:10s} {rates[name]:7.1f} env steps/s ({rates[name] / rates['plain']:4.2f}x plain)", flush=True)
+              f"{min(1000, steps // 3)} random; 1 and 2 learner threads, acting on one) ==")
+        for threads in (1, 2):
+            rates = {}
+            for name, kw in (("plain", dict(update="plain")), ("fast", dict(update="fast")),
+                             ("fast bf16", dict(update="fast", bf16=True))):
+                rates[name] = training_steps(SACConfig(init_random_frames=min(1000, steps // 3), **kw), steps, threads)
+                print(f"  threads {threads} {name:10s} {rates[name]:7.1f} env steps/s "
+                      f"({rates[name] / rates['plain']:4.2f}x plain)", flush=True)
         torch.set_flush_denormal(False)  # train() turns it on for the process
         torch.set_num_threads(1)
 

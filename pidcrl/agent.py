@@ -52,9 +52,9 @@ class SACConfig:
     ``"plain"`` (torchrl's ``SACLoss`` on the batch TensorDict) on the same parameters and
     optimisers, without TensorDicts on the hot path; with the same seed both give the same
     losses and parameters to float rounding (1.4-1.7x the plain update's updates/s at the
-    default sizes, 1.1-1.2x at the paper's). ``bf16`` (fast update only) runs its
+    default sizes, 1.1-1.3x at the paper's). ``bf16`` (fast update only) runs its
     hidden-to-hidden matmuls in bfloat16 with fp32 master weights and optimisers: on this CPU's
-    AMX 1.1-1.4x the fp32 fast update at the default sizes and 2.1-2.5x at the paper's
+    AMX 1.1-1.4x the fp32 fast update at the default sizes and 1.9-2.5x at the paper's
     (``benchmarks/throughput.py``), with losses within 4e-4 relative of fp32
     (``tests/test_fast_sac.py``).
     """

@@ -40,7 +40,7 @@ from pidcrl.report import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["train", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
-           "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
+           "training_batches", "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
 STORED_KEYS = [
@@ -54,13 +54,33 @@ CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
 
-def sample_batches(buffer, n: int, batch_size: int):
+def sample_batches(buffer, n: int, batch_size: int, *, prepare=None):
     """``n`` independent batches from one buffer call: one sample of ``n * batch_size``
-    transitions, shuffled (HER relabels the head of a sample) and split."""
+    transitions, shuffled (HER relabels the head of a sample), passed through ``prepare``
+    (``TensorDict -> TensorDict``, per-transition work done once for all ``n`` batches) and split."""
     if n <= 0:
         return []
     big = buffer.sample(n * batch_size)
-    return big[torch.randperm(len(big))].split(batch_size)
+    big = big[torch.randperm(len(big))]
+    if prepare is not None:
+        big = prepare(big)
+    return big.split(batch_size)
+
+
+def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, success_threshold: float | None = None):
+    """The ``n`` SAC batches of one learner phase, each transition's reward and flags set once
+    for all of them (the AIM potential does not change during the phase): the next goal set to
+    the transition's goal (so a random-walk switch does not leak into the bootstrap), success
+    marked terminal when ``success_threshold`` is given (:func:`mark_success_terminal`), and
+    the AIM reward (:meth:`AIMLoss.reward`)."""
+
+    def prepare(batch):
+        batch.set_(("next", "desired_goal"), batch["desired_goal"])
+        if success_threshold is not None:
+            mark_success_terminal(batch, success_threshold)
+        return aim_loss.reward(batch)
+
+    return sample_batches(buffer, n, batch_size, prepare=prepare)
 
 
 def mark_success_terminal(batch, threshold: float) -> None:
@@ -211,12 +231,11 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         if collected >= cfg.agent.init_random_frames:
             torch.set_num_threads(cfg.num_threads)
             metrics = {}
-            for batch in sample_batches(replay, int(data.numel() * cfg.agent.utd_ratio), cfg.agent.batch_size):
-                # one goal per transition: a random-walk switch must not leak into the bootstrap
-                batch.set_(("next", "desired_goal"), batch["desired_goal"])
-                if cfg.agent.terminal_on_success:
-                    mark_success_terminal(batch, spec.distance_threshold)
-                metrics.update(agent.update(aim_loss.reward(batch)))
+            batches = training_batches(replay, int(data.numel() * cfg.agent.utd_ratio), batch_size=cfg.agent.batch_size,
+                                       aim_loss=aim_loss,
+                                       success_threshold=spec.distance_threshold if cfg.agent.terminal_on_success else None)
+            for batch in batches:
+                metrics.update(agent.update(batch))
             _check_finite(metrics, run_dir, collected)
             for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)

@@ -166,3 +166,32 @@ def test_aim_on_random_relabels_is_goal_conditioned():
             f = aim.potential(probe, torch.tensor([1.0, 0.0]).expand(5, 2)).squeeze(-1)
         peaks[strategy] = probe[f.argmax(), 0].item()
     assert peaks["random"] <= 2.0 and peaks["future"] >= 6.0, peaks
+
+
+def test_training_batches_prepare_every_transition_as_a_per_batch_loop():
+    from pidcrl.agent import make_aim
+    from pidcrl.train import mark_success_terminal, training_batches
+
+    spec = get_maze("PointUMaze")
+    rb = make_her_replay_buffer(spec, SACConfig(her_ratio=0.5, buffer_size=1000))
+    for k in range(20):
+        rb.extend(_episode(10, goal=(float(k % 3), 0.0)))
+    aim, _, _ = make_aim(spec)
+    torch.manual_seed(3)
+    got = training_batches(rb, 6, batch_size=40, aim_loss=aim, success_threshold=spec.distance_threshold)
+    torch.manual_seed(3)
+    expected = []
+    for batch in sample_batches(rb, 6, 40):
+        batch.set_(("next", "desired_goal"), batch["desired_goal"])
+        mark_success_terminal(batch, spec.distance_threshold)
+        expected.append(aim.reward(batch))
+    assert len(got) == 6 and all(len(b) == 40 for b in got)
+    for a, b in zip(got, expected):
+        for key in ("desired_goal", ("next", "desired_goal"), ("next", "terminated"), ("next", "done"), "action"):
+            torch.testing.assert_close(a[key], b[key], atol=0.0, rtol=0.0)
+        torch.testing.assert_close(a["next", "reward"], b["next", "reward"], atol=1e-6, rtol=1e-6)
+    assert any(b["next", "terminated"].any() for b in got)  # the threshold marks some relabelled successes
+    # without a threshold the stored flags are kept
+    torch.manual_seed(3)
+    plain = training_batches(rb, 6, batch_size=40, aim_loss=aim)
+    assert not any(b["next", "terminated"].any() for b in plain)

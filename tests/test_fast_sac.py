@@ -211,3 +211,36 @@ def test_fast_actor_follows_updates_and_checkpoint_loads():
 def test_plain_path_acts_with_the_torchrl_actor():
     _, agent = _agent(update="plain", **DEFAULT)
     assert agent.policy is agent.actor
+
+
+def test_direct_fused_adam_step_is_the_optimizer_step():
+    from pidcrl.objectives.fast_sac import _adam_step
+
+    def setup():
+        torch.manual_seed(0)
+        params = [torch.nn.Parameter(torch.randn(2, 8, 5)), torch.nn.Parameter(torch.randn(2, 8))]
+        return params, torch.optim.Adam(params, lr=1e-3, fused=True)
+
+    (pa, oa), (pb, ob) = setup(), setup()
+    for step in range(4):
+        grads = [torch.randn_like(p) for p in pa]
+        for p, q, g in zip(pa, pb, grads):
+            p.grad, q.grad = g.clone(), g.clone()
+        oa.step()
+        _adam_step(ob)  # the first call falls back on step(), which creates the state
+        for p, q in zip(pa, pb):
+            torch.testing.assert_close(q, p, atol=0.0, rtol=0.0, msg=lambda m: f"step {step}: {m}")
+    assert ob.state[pb[0]]["step"].item() == 4
+    # a loaded state dict is followed (the state tensors are looked up at each call)
+    ob.load_state_dict(copy.deepcopy(oa.state_dict()))
+    for p, q in zip(pa, pb):
+        p.grad = q.grad = torch.ones_like(p)
+    oa.step()
+    _adam_step(ob)
+    for p, q in zip(pa, pb):
+        torch.testing.assert_close(q, p, atol=0.0, rtol=0.0)
+    # a parameter without a gradient: optimizer.step() skips it, and so does the fallback
+    pb[1].grad = None
+    before = pb[1].detach().clone()
+    _adam_step(ob)
+    torch.testing.assert_close(pb[1].detach(), before, atol=0.0, rtol=0.0)

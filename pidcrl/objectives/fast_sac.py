@@ -161,6 +161,35 @@ def _actor_parts(loss: SACLoss) -> tuple[GoalConditionedMLP, list[tuple[torch.Te
     return mlp, _linear_layers(loss.actor_network_params, mlp), head
 
 
+def _adam_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()`` of a single-group fused Adam, without its Python bookkeeping.
+
+    A speed trick (``docs/benchmarks.md`` section 1d: ``Optimizer.step``'s Python wrapper costs
+    about 0.15 ms a call at the default sizes, as long as the fused kernel itself): the two
+    calls ``torch.optim.Adam(fused=True)`` makes on CPU, ``_foreach_add_`` of the step counts
+    and ``_fused_adam_``, on the optimiser's own state tensors, looked up at each call (so a
+    loaded state dict is followed). Anything else falls back on ``optimizer.step()``: another
+    configuration, a parameter without a gradient, or state not initialised yet.
+    """
+    group = optimizer.param_groups[0]
+    if (len(optimizer.param_groups) != 1 or not group.get("fused") or group["amsgrad"] or group["maximize"]
+            or group.get("decoupled_weight_decay") or isinstance(group["lr"], torch.Tensor)):
+        optimizer.step()
+        return
+    params = group["params"]
+    grads = [p.grad for p in params]
+    states = [optimizer.state.get(p) for p in params]
+    if any(g is None for g in grads) or not all(states):
+        optimizer.step()
+        return
+    steps = [st["step"] for st in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    torch._fused_adam_(params, grads, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [], steps,
+                       amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+                       eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
+
+
 class FastActor(TensorDictModuleBase):
     """The SAC actor for acting (collection and evaluation), on plain tensors.
 
@@ -359,7 +388,7 @@ class FastSACUpdate:
             actor_layers = self._cast(self.actor_layers)
         loss_q = self._critic_loss(batch, x_q, alpha, actor_layers, self._cast(self.q_layers))
         loss_q.backward()
-        self.optim_critic.step()
+        _adam_step(self.optim_critic)
         return {"loss_qvalue": loss_q.detach()}
 
     def full_step(self, batch: SACBatch) -> dict[str, torch.Tensor]:
@@ -388,8 +417,8 @@ class FastSACUpdate:
         else:
             sgd_alpha_step(loss.log_alpha, entropy, lr=self.alpha_lr, target_entropy=float(loss.target_entropy),
                            min_alpha=self.min_alpha, max_alpha=self.max_alpha)
-        self.optim_critic.step()
-        self.optim_actor.step()
+        _adam_step(self.optim_critic)
+        _adam_step(self.optim_actor)
         self.soft_update()
         return {"loss_qvalue": loss_q.detach(), "loss_actor": loss_actor.detach(), "alpha": alpha, "entropy": entropy}
 

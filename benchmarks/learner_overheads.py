@@ -1,0 +1,138 @@
+"""The learner's per-update overheads that session 5 removed, each against what it replaced, in one run.
+
+    python benchmarks/learner_overheads.py [--threads 1]
+
+1. Batch preparation: the per-batch loop the training loop ran before (split the sample, then
+   per batch: fix the next goal, mark success terminal, the AIM reward) against
+   ``pidcrl.train.training_batches`` (the same work once on the whole sample, then split);
+   ms per batch, equal results are checked by ``tests/test_agent.py``.
+2. The optimiser step: ``torch.optim.Adam(fused=True).step()`` against
+   ``pidcrl.objectives.fast_sac._adam_step`` (the same fused kernel without the Python
+   wrapper) on the critic's parameters; us per call.
+3. Whole updates (``SACAgent.update`` on the fast path, bf16 and fp32, default and paper
+   sizes): both of the above before / after. ``_adam_step`` is switched by patching the
+   module attribute the update calls, so both variants run the same code otherwise.
+
+Every pair is measured interleaved in rounds in one process (median of the rounds), with
+process CPU time at one thread, wall time otherwise, so a noisy machine slows both alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from throughput import learner  # noqa: E402
+
+import pidcrl.objectives.fast_sac as fast_sac  # noqa: E402
+from pidcrl.agent import SACConfig  # noqa: E402
+from pidcrl.mazes import get_maze  # noqa: E402
+from pidcrl.train import mark_success_terminal, sample_batches, training_batches  # noqa: E402
+
+SPEC = get_maze("PointUMaze")
+
+
+def per_batch_loop(rb, n, batch_size, aim):
+    """What the training loop did before ``training_batches``."""
+    out = []
+    for batch in sample_batches(rb, n, batch_size):
+        batch.set_(("next", "desired_goal"), batch["desired_goal"])
+        mark_success_terminal(batch, SPEC.distance_threshold)
+        out.append(aim.reward(batch))
+    return out
+
+
+def once(rb, n, batch_size, aim):
+    return training_batches(rb, n, batch_size=batch_size, aim_loss=aim, success_threshold=SPEC.distance_threshold)
+
+
+def interleaved(variants: dict, rounds: int, clock) -> dict:
+    """Seconds per call of each ``fn`` (a dict of name -> (fn, calls per round)), median round."""
+    for fn, k in variants.values():
+        fn(max(1, k // 5))
+    times = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, (fn, k) in variants.items():
+            t = clock()
+            fn(k)
+            times[name].append((clock() - t) / k)
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
+def optimizer_pair(cfg: SACConfig):
+    agent, _, _ = learner(cfg, SPEC)
+    opt = agent.optim_critic
+    params = opt.param_groups[0]["params"]
+    for p in params:
+        p.grad = torch.zeros_like(p)
+    opt.step()  # creates the state
+
+    def step(k):
+        for _ in range(k):
+            opt.step()
+
+    def direct(k):
+        for _ in range(k):
+            fast_sac._adam_step(opt)
+    return step, direct
+
+
+def update_pair(cfg: SACConfig):
+    """``(before, after)`` runners of whole updates on two identical learners."""
+    direct = fast_sac._adam_step
+
+    def make(prepare, adam):
+        agent, rb, aim = learner(cfg, SPEC)
+
+        def run(k):
+            fast_sac._adam_step = adam
+            torch.set_flush_denormal(True)
+            try:
+                for batch in prepare(rb, k, cfg.batch_size, aim):
+                    agent.update(batch)
+            finally:
+                fast_sac._adam_step = direct
+        return run
+    return make(per_batch_loop, lambda opt: opt.step()), make(once, direct)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=7)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    clock = time.process_time if args.threads == 1 else time.perf_counter
+    print(f"== learner overheads, {args.threads} thread(s), median of {args.rounds} interleaved rounds "
+          f"({'CPU' if args.threads == 1 else 'wall'} time) ==")
+
+    _, rb, aim = learner(SACConfig(), SPEC)
+    t = interleaved({"per batch": (lambda k: per_batch_loop(rb, 50, 256, aim), 4),
+                     "once": (lambda k: once(rb, 50, 256, aim), 4)}, args.rounds, clock)
+    t = {name: v / 50 for name, v in t.items()}  # per batch of 256
+    print(f"  batch preparation (50 batches of 256 per sample): per batch {1e3 * t['per batch']:.3f} ms, "
+          f"training_batches {1e3 * t['once']:.3f} ms ({t['per batch'] / t['once']:.2f}x)", flush=True)
+
+    sizes = (("default 2x256, batch 256", dict(), 200), ("paper 3x512, batch 512", dict(hidden=(512, 512, 512), batch_size=512), 30))
+    for label, size, _ in sizes:
+        step, direct = optimizer_pair(SACConfig(**size))
+        t = interleaved({"step": (step, 200), "direct": (direct, 200)}, args.rounds, clock)
+        print(f"  {label}: critic Adam.step() {1e6 * t['step']:.0f} us, _adam_step {1e6 * t['direct']:.0f} us "
+              f"({t['step'] / t['direct']:.2f}x)", flush=True)
+
+    for label, size, n in sizes:
+        for bf16 in (False, True):
+            before, after = update_pair(SACConfig(**size, update="fast", bf16=bf16))
+            t = interleaved({"before": (before, n), "after": (after, n)}, args.rounds, clock)
+            print(f"  {label}, fast {'bf16' if bf16 else 'fp32'}: before {1 / t['before']:6.1f} updates/s, "
+                  f"after {1 / t['after']:6.1f} updates/s ({t['before'] / t['after']:.2f}x)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
