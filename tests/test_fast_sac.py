@@ -244,3 +244,21 @@ def test_direct_fused_adam_step_is_the_optimizer_step():
     before = pb[1].detach().clone()
     _adam_step(ob)
     torch.testing.assert_close(pb[1].detach(), before, atol=0.0, rtol=0.0)
+
+
+def test_direct_adam_step_falls_back_on_other_optimisers():
+    from pidcrl.objectives.fast_sac import _adam_step
+
+    for make in (lambda p: torch.optim.Adam(p, lr=1e-3), lambda p: torch.optim.Adam(p, lr=1e-3, fused=True, amsgrad=True),
+                 lambda p: torch.optim.SGD(p, lr=1e-3)):
+        torch.manual_seed(0)
+        pa, pb = [torch.nn.Parameter(torch.randn(4, 3))], [torch.nn.Parameter(torch.randn(4, 3))]
+        with torch.no_grad():
+            pb[0].copy_(pa[0])
+        oa, ob = make(pa), make(pb)
+        for _ in range(3):
+            g = torch.randn(4, 3)
+            pa[0].grad, pb[0].grad = g.clone(), g.clone()
+            oa.step()
+            _adam_step(ob)
+        torch.testing.assert_close(pb[0], pa[0], atol=0.0, rtol=0.0)

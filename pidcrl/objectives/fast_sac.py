@@ -172,7 +172,8 @@ def _adam_step(optimizer: torch.optim.Optimizer) -> None:
     configuration, a parameter without a gradient, or state not initialised yet.
     """
     group = optimizer.param_groups[0]
-    if (len(optimizer.param_groups) != 1 or not group.get("fused") or group["amsgrad"] or group["maximize"]
+    if (len(optimizer.param_groups) != 1 or not isinstance(optimizer, torch.optim.Adam) or not group.get("fused")
+            or group["amsgrad"] or group["maximize"] or group.get("capturable") or group.get("differentiable")
             or group.get("decoupled_weight_decay") or isinstance(group["lr"], torch.Tensor)):
         optimizer.step()
         return
