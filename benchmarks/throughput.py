@@ -12,7 +12,8 @@ Prints, in one run:
     interleaved, in rounds, in one process (the median round is reported), so that a noisy,
     shared machine slows them alike;
   * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16,
-    1 and 2 learner threads; the fast path also acts with ``FastActor``).
+    1 and 2 learner threads; the fast path also acts with ``FastActor``), over the whole run and
+    after its random steps (the loop at one update per step, from ``eval.csv``).
 
 Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-updates] [--skip-train]``.
 """
@@ -20,9 +21,11 @@ Run: ``python benchmarks/throughput.py [--quick] [--skip-env] [--skip-updates] [
 from __future__ import annotations
 
 import argparse
+import csv
 import statistics
 import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -150,14 +153,30 @@ def interleaved(runners, n, rounds=5):
     return {name: statistics.median(r) for name, r in rates.items()}
 
 
-def training_steps(agent_cfg: SACConfig, total_steps: int, threads: int = 1) -> float:
+def steady_rate(run_dir, after_step: int) -> float:
+    """Env steps/s between the first evaluation at or after ``after_step`` and the last one, from
+    the run's ``eval.csv`` (its ``wall_time_s`` is written after each evaluation): the loop at
+    one update per step, evaluations and AIM training included, start-up, the random warm-up
+    steps and the end-of-run pictures not."""
+    with open(Path(run_dir) / "eval.csv") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) >= after_step]
+    if len(rows) < 2:
+        return float("nan")
+    first, last = rows[0], rows[-1]
+    return (int(last["step"]) - int(first["step"])) / (float(last["wall_time_s"]) - float(first["wall_time_s"]))
+
+
+def training_steps(agent_cfg: SACConfig, total_steps: int, threads: int = 1) -> tuple[float, float]:
     """Env steps/s of a whole ``pidcrl.train.train`` run (collection, AIM, SAC updates, evals),
-    with ``threads`` learner threads (``TrainConfig.num_threads``; acting uses one)."""
-    cfg = TrainConfig(total_steps=total_steps, num_threads=threads, checkpoint_every=0, agent=agent_cfg)
+    with ``threads`` learner threads (``TrainConfig.num_threads``; acting uses one): over the
+    whole run, and in its steady state after the random steps (:func:`steady_rate`)."""
+    cfg = TrainConfig(total_steps=total_steps, num_threads=threads, checkpoint_every=0,
+                      eval_every=max(1, min(1000, total_steps // 3)), agent=agent_cfg)
     with tempfile.TemporaryDirectory() as run_dir:
         t = time.perf_counter()
         train(cfg, run_dir, progress=False)
-        return total_steps / (time.perf_counter() - t)
+        overall = total_steps / (time.perf_counter() - t)
+        return overall, steady_rate(run_dir, agent_cfg.init_random_frames)
 
 
 def main():
@@ -230,8 +249,9 @@ def main():
             for name, kw in (("plain", dict(update="plain")), ("fast", dict(update="fast")),
                              ("fast bf16", dict(update="fast", bf16=True))):
                 rates[name] = training_steps(SACConfig(init_random_frames=min(1000, steps // 3), **kw), steps, threads)
-                print(f"  threads {threads} {name:10s} {rates[name]:7.1f} env steps/s "
-                      f"({rates[name] / rates['plain']:4.2f}x plain)", flush=True)
+                (whole, steady), (whole0, steady0) = rates[name], rates["plain"]
+                print(f"  threads {threads} {name:10s} whole run {whole:7.1f} env steps/s ({whole / whole0:4.2f}x plain), "
+                      f"after the random steps {steady:7.1f} ({steady / steady0:4.2f}x)", flush=True)
         torch.set_flush_denormal(False)  # train() turns it on for the process
         torch.set_num_threads(1)
 
