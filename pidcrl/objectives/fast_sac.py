@@ -201,7 +201,8 @@ class FastActor(TensorDictModuleBase):
     ``DETERMINISTIC``) its deterministic sample ``tanh(loc)``. It skips what acting does not
     need: the distribution object, the TensorDict round trips of the actor's submodules and the
     log-probability (its ``loc``, ``scale`` and ``action_log_prob`` outputs are not written).
-    A batch-1 action measured 0.42 -> 0.12 ms of CPU time (``docs/benchmarks.md`` section 1c).
+    A batch-1 action measured 0.42 -> 0.12 ms of CPU time (``docs/benchmarks.md`` section 1c), and
+    0.13 -> 0.09 ms (0.09 -> 0.05 deterministic) with the safe tanh inlined (section 1d).
 
     Args:
         loss: the ``SACLoss`` whose actor is acted with (as :class:`FastSACUpdate` supports).
@@ -228,7 +229,10 @@ class FastActor(TensorDictModuleBase):
             x = loc + torch.empty_like(loc).normal_() * scale  # Normal.rsample's draw
         else:
             x = out.chunk(2, dim=-1)[0]  # the deterministic sample needs no scale
-        tensordict.set("action", safetanh_noeps(x))
+        # safetanh_noeps's forward (tanh clamped 1 ulp inside +-1), without the autograd.Function
+        # call, whose argument binding costs about a third of this method (no gradient here)
+        lim = 1.0 - torch.finfo(x.dtype).resolution
+        tensordict.set("action", x.tanh().clamp_(-lim, lim))
         return tensordict
 
 
