@@ -20,7 +20,6 @@ process CPU time at one thread, wall time otherwise, so a noisy machine slows bo
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from throughput import learner  # noqa: E402
+from throughput import interleaved, learner  # noqa: E402
 
 import pidcrl.objectives.fast_sac as fast_sac  # noqa: E402
 from pidcrl.agent import SACConfig  # noqa: E402
@@ -50,19 +49,6 @@ def per_batch_loop(rb, n, batch_size, aim):
 
 def once(rb, n, batch_size, aim):
     return training_batches(rb, n, batch_size=batch_size, aim_loss=aim, success_threshold=SPEC.distance_threshold)
-
-
-def interleaved(variants: dict, rounds: int, clock) -> dict:
-    """Seconds per call of each ``fn`` (a dict of name -> (fn, calls per round)), median round."""
-    for fn, k in variants.values():
-        fn(max(1, k // 5))
-    times = {name: [] for name in variants}
-    for _ in range(rounds):
-        for name, (fn, k) in variants.items():
-            t = clock()
-            fn(k)
-            times[name].append((clock() - t) / k)
-    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def optimizer_pair(cfg: SACConfig):
@@ -113,25 +99,25 @@ def main() -> None:
           f"({'CPU' if args.threads == 1 else 'wall'} time) ==")
 
     _, rb, aim = learner(SACConfig(), SPEC)
-    t = interleaved({"per batch": (lambda k: per_batch_loop(rb, 50, 256, aim), 4),
-                     "once": (lambda k: once(rb, 50, 256, aim), 4)}, args.rounds, clock)
-    t = {name: v / 50 for name, v in t.items()}  # per batch of 256
-    print(f"  batch preparation (50 batches of 256 per sample): per batch {1e3 * t['per batch']:.3f} ms, "
-          f"training_batches {1e3 * t['once']:.3f} ms ({t['per batch'] / t['once']:.2f}x)", flush=True)
+    r = interleaved({"per batch": lambda k: [per_batch_loop(rb, 50, 256, aim) for _ in range(k)],
+                     "once": lambda k: [once(rb, 50, 256, aim) for _ in range(k)]}, 4 * args.rounds, args.rounds, clock=clock)
+    ms = {name: 1e3 / (50 * rate) for name, rate in r.items()}  # per batch of 256
+    print(f"  batch preparation (50 batches of 256 per sample): per batch {ms['per batch']:.3f} ms, "
+          f"training_batches {ms['once']:.3f} ms ({ms['per batch'] / ms['once']:.2f}x)", flush=True)
 
     sizes = (("default 2x256, batch 256", dict(), 200), ("paper 3x512, batch 512", dict(hidden=(512, 512, 512), batch_size=512), 30))
     for label, size, _ in sizes:
         step, direct = optimizer_pair(SACConfig(**size))
-        t = interleaved({"step": (step, 200), "direct": (direct, 200)}, args.rounds, clock)
-        print(f"  {label}: critic Adam.step() {1e6 * t['step']:.0f} us, _adam_step {1e6 * t['direct']:.0f} us "
-              f"({t['step'] / t['direct']:.2f}x)", flush=True)
+        r = interleaved({"step": step, "direct": direct}, 200 * args.rounds, args.rounds, clock=clock)
+        print(f"  {label}: critic Adam.step() {1e6 / r['step']:.0f} us, _adam_step {1e6 / r['direct']:.0f} us "
+              f"({r['direct'] / r['step']:.2f}x)", flush=True)
 
     for label, size, n in sizes:
         for bf16 in (False, True):
             before, after = update_pair(SACConfig(**size, update="fast", bf16=bf16))
-            t = interleaved({"before": (before, n), "after": (after, n)}, args.rounds, clock)
-            print(f"  {label}, fast {'bf16' if bf16 else 'fp32'}: before {1 / t['before']:6.1f} updates/s, "
-                  f"after {1 / t['after']:6.1f} updates/s ({t['before'] / t['after']:.2f}x)", flush=True)
+            r = interleaved({"before": before, "after": after}, n * args.rounds, args.rounds, clock=clock)
+            print(f"  {label}, fast {'bf16' if bf16 else 'fp32'}: before {r['before']:6.1f} updates/s, "
+                  f"after {r['after']:6.1f} updates/s ({r['after'] / r['before']:.2f}x)", flush=True)
 
 
 if __name__ == "__main__":

@@ -8,9 +8,9 @@ Prints, in one run:
     pidcrl's plain path (``SACConfig(update="plain")``: one buffer call and one reward pass for
     many batches (``pidcrl.train.training_batches``), critic-only steps between actor steps,
     fused Adam, denormals flushed, SACLoss on the batch TensorDict); and the same schedule
-    through ``FastSACUpdate`` (``update="fast"``), in fp32 and with ``bf16=True``. Ratios are against pidcrl's plain path. The four are measured
-    interleaved, in rounds, in one process (the median round is reported), so that a noisy,
-    shared machine slows them alike;
+    through ``FastSACUpdate`` (``update="fast"``), in fp32 and with ``bf16=True``. Ratios are
+    against pidcrl's plain path. The four are measured interleaved, in rounds, in one process
+    (the median round is reported), so that a noisy, shared machine slows them alike;
   * env steps/s of whole short training runs (``pidcrl.train.train``, plain / fast / fast bf16,
     1 and 2 learner threads; the fast path also acts with ``FastActor``), over the whole run and
     after its random steps (the loop at one update per step, from ``eval.csv``).
@@ -138,18 +138,19 @@ def pidcrl_updates(cfg, spec):
     return run
 
 
-def interleaved(runners, n, rounds=5):
-    """Updates/s of each runner: after a warm-up, ``rounds`` rounds of ``n // rounds`` updates
-    each, one runner after the other; the median round."""
+def interleaved(runners, n, rounds=5, *, clock=time.perf_counter):
+    """Calls/s (here updates/s) of each runner (``run(k)`` makes ``k`` calls): after a warm-up,
+    ``rounds`` rounds of ``n // rounds`` calls each, one runner after the other, timed with
+    ``clock``; the median round."""
     per_round = max(1, n // rounds)
     for run in runners.values():
         run(max(2, per_round // 5))
     rates = {name: [] for name in runners}
     for _ in range(rounds):
         for name, run in runners.items():
-            t = time.perf_counter()
+            t = clock()
             run(per_round)
-            rates[name].append(per_round / (time.perf_counter() - t))
+            rates[name].append(per_round / (clock() - t))
     return {name: statistics.median(r) for name, r in rates.items()}
 
 

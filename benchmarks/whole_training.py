@@ -39,7 +39,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as run_dir:
                 t = time.perf_counter()
                 train(cfg, run_dir, progress=False)
-                rate = args.steps / (time.perf_counter() - t), steady_rate(run_dir, 2000)
+                rate = args.steps / (time.perf_counter() - t), steady_rate(run_dir, cfg.agent.init_random_frames)
             plain = plain or rate
             print(f"threads {threads} {name:10s} whole run {rate[0]:6.1f} env steps/s ({rate[0] / plain[0]:4.2f}x plain), "
                   f"after the random steps {rate[1]:6.1f} ({rate[1] / plain[1]:4.2f}x)", flush=True)
