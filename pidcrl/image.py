@@ -48,6 +48,7 @@ __all__ = [
     "trajectory_image",
     "non_white",
     "make_masks",
+    "brush_strokes",
     "recover_markers",
     "to_uint8",
 ]
@@ -264,6 +265,84 @@ def _check_range(name: str, rng, lo=0.0, hi=1.0) -> tuple[float, float]:
     return a, b
 
 
+def _int_range(name: str, rng) -> tuple[int, int]:
+    a, b = (rng, rng) if isinstance(rng, (int, np.integer)) else rng
+    if not (int(a) == a and int(b) == b and 1 <= a <= b):
+        raise ValueError(f"{name} must be a (low, high) pair of integers with 1 <= low <= high, got {rng!r}")
+    return int(a), int(b)
+
+
+def brush_strokes(
+    n: int,
+    shape: tuple[int, int],
+    *,
+    generator: torch.Generator,
+    strokes: tuple[int, int] = (4, 8),
+    segments: tuple[int, int] = (1, 5),
+    length: tuple[float, float] = (1.5625, 2.34375),
+    thickness: tuple[float, float] = (0.03125, 0.0625),
+    cover: tuple[float, float] = (0.15, 0.5),
+    device=None,
+    max_rounds: int = 64,
+) -> Tensor:
+    """``n`` random brush-stroke masks ``[n, H, W]`` bool (free-form inpainting masks).
+
+    Each mask holds a uniform number of strokes in ``strokes``; a stroke is a polyline of a
+    uniform number of segments in ``segments`` that starts at a uniform point of the image and
+    heads in a uniform direction at every vertex; each segment's length (``length``) and each
+    stroke's width (``thickness``) are fractions of the larger image side. Segments run off the
+    image and are clipped by it. A mask whose share of covered pixels lies outside ``cover`` is
+    redrawn, only those masks, up to ``max_rounds`` times (then the last draw is kept). Every
+    pixel's distance to every segment is computed in one batched pass: no loop over pixels.
+    The defaults are the reference implementation's masks (4-8 strokes of 1-5 segments, 100-150
+    pixels long and 2-4 wide at 64 x 64, covering 15-50 % of the image).
+    """
+    s_lo, s_hi = _int_range("strokes", strokes)
+    g_lo, g_hi = _int_range("stroke_segments", segments)
+    l_lo, l_hi = _check_range("stroke_length", length, hi=10.0)
+    w_lo, w_hi = _check_range("stroke_width", thickness)
+    c_lo, c_hi = _check_range("stroke_cover", cover)
+    H, W = (int(v) for v in shape)
+    side = float(max(H, W))
+    rows = torch.arange(H, device=device, dtype=torch.float32) + 0.5
+    cols = torch.arange(W, device=device, dtype=torch.float32) + 0.5
+    pix = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), -1).reshape(-1, 2)  # [HW, 2] (row, col)
+    size = torch.tensor([H, W], device=device, dtype=torch.float32)
+
+    def draw(m: int) -> Tensor:
+        n_strokes = torch.randint(s_lo, s_hi + 1, (m, 1), generator=generator, device=device)
+        n_segs = torch.randint(g_lo, g_hi + 1, (m, s_hi, 1), generator=generator, device=device)
+        start = torch.rand((m, s_hi, 1, 2), generator=generator, device=device) * size
+        angle = _uniform(generator, (m, s_hi, g_hi), 0.0, 2 * math.pi, device)
+        seg_len = _uniform(generator, (m, s_hi, g_hi), l_lo, l_hi, device) * side
+        half_w = _uniform(generator, (m, s_hi, 1), w_lo, w_hi, device) * side / 2
+        steps = torch.stack((torch.sin(angle), torch.cos(angle)), -1) * seg_len[..., None]
+        verts = torch.cat((start, start + steps.cumsum(2)), dim=2)  # [m, S, G + 1, 2]
+        a, b = verts[:, :, :-1], verts[:, :, 1:]  # [m, S, G, 2]
+        hw = half_w.expand(m, s_hi, g_hi)
+        # only the segments that exist and whose (widened) bounding box meets the image
+        keep = (torch.arange(g_hi, device=device) < n_segs) & (torch.arange(s_hi, device=device)[:, None]
+                                                                < n_strokes[..., None])
+        keep &= ((torch.minimum(a, b) - hw[..., None] < size) & (torch.maximum(a, b) + hw[..., None] > 0)).all(-1)
+        which = keep.nonzero()[:, 0]  # the mask of each kept segment
+        a, b, hw = a[keep], b[keep], hw[keep]  # [N, 2], [N, 2], [N]
+        ab = b - a
+        rel = pix[:, None] - a  # [HW, N, 2]
+        t = ((rel * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-9)).clamp(0, 1)
+        hit = (rel - t[..., None] * ab).square().sum(-1) <= hw.square()  # [HW, N]
+        count = torch.zeros(m, H * W, device=device).index_add_(0, which, hit.T.to(torch.float32))
+        return (count > 0).reshape(m, H, W)
+
+    out = draw(n)
+    for _ in range(max_rounds):
+        share = out.float().mean((-2, -1))
+        bad = torch.nonzero((share < c_lo) | (share > c_hi)).flatten()
+        if bad.numel() == 0:
+            break
+        out[bad] = draw(bad.numel())
+    return out
+
+
 def make_masks(
     images: Tensor,
     geometry: PixelGeometry,
@@ -275,9 +354,11 @@ def make_masks(
     box_prob: float = 0.0,
     box_size: tuple[float, float] = (0.15, 0.5),
     stroke_prob: float = 0.0,
-    stroke_segments: int = 4,
+    strokes: tuple[int, int] = (1, 1),
+    stroke_segments: tuple[int, int] = (4, 4),
     stroke_length: tuple[float, float] = (0.2, 0.5),
     stroke_width: tuple[float, float] = (0.06, 0.15),
+    stroke_cover: tuple[float, float] = (0.0, 1.0),
     goals: Tensor | None = None,
     goal_size: float = MARKER_SIZE,
 ) -> Tensor:
@@ -286,8 +367,15 @@ def make_masks(
     Mask (``True`` = to be inpainted) = every non-white pixel (trajectory and goal marker,
     :data:`NON_WHITE_THRESHOLD`) dilated by ``dilate`` pixels, OR a random subset of pixels,
     OR (with probability ``box_prob`` per mask) a random box, OR (with probability
-    ``stroke_prob``) a random brush stroke. Sizes are fractions of the image side, so they mean
-    the same at any resolution. The same function serves training and inference.
+    ``stroke_prob``) a set of random brush strokes. Sizes are fractions of the image side, so
+    they mean the same at any resolution. The same function serves training and inference.
+
+    Brush strokes (:func:`brush_strokes`): each mask that gets them draws a number of polylines
+    in ``strokes``, each of a number of straight segments in ``stroke_segments``, starting at a
+    uniform point of the image and turning by a uniform angle at every vertex; segments may run
+    off the image and are clipped there. A mask whose strokes cover a share of the image outside
+    ``stroke_cover`` is redrawn (the reference implementation's rule; its mask is
+    ``strokes=(4, 8)``, ``stroke_segments=(1, 5)``, ``stroke_cover=(0.15, 0.5)``).
 
     Args:
         images: heatmaps ``[B, 3, H, W]`` or ``[3, H, W]`` in ``[-1, 1]``.
@@ -299,10 +387,13 @@ def make_masks(
         random_fraction: probability that any other pixel is masked.
         box_prob: probability that a mask also gets a random box.
         box_size: ``(min, max)`` side of the box, as a fraction of each image side.
-        stroke_prob: probability that a mask also gets a brush stroke.
-        stroke_segments: segments in a stroke (a random polyline, its vertices kept in the image).
+        stroke_prob: probability that a mask also gets brush strokes.
+        strokes: ``(min, max)`` number of strokes per mask (inclusive).
+        stroke_segments: ``(min, max)`` straight segments per stroke (inclusive).
         stroke_length: ``(min, max)`` length of a segment, as a fraction of the larger side.
-        stroke_width: ``(min, max)`` width of the stroke, as a fraction of the larger side.
+        stroke_width: ``(min, max)`` width of a stroke, as a fraction of the larger side.
+        stroke_cover: ``(min, max)`` share of the image the strokes of one mask must cover;
+            masks outside it are redrawn.
         goals: optional world ``(x, y)`` ``[B, 2]`` (``[2]`` unbatched): the square of side
             ``goal_size`` around each goal (every pixel it touches) is masked as well. Training
             passes the marker-free heatmap plus the target goal here: the marker must lie inside
@@ -354,28 +445,11 @@ def make_masks(
         box = in_r[..., :, None] & in_c[..., None, :] & (u[..., 0] < box_prob)[..., None, None]
         mask = mask | box.unsqueeze(2)
     if stroke_prob > 0:
-        l_lo, l_hi = _check_range("stroke_length", stroke_length, hi=2.0)
-        w_lo, w_hi = _check_range("stroke_width", stroke_width)
-        S = int(stroke_segments)
-        if S < 1:
-            raise ValueError(f"stroke_segments must be >= 1, got {stroke_segments!r}")
-        side = float(max(H, W))
         use = torch.rand((B, k), generator=generator, device=dev) < stroke_prob
-        start = torch.rand((B, k, 1, 2), generator=generator, device=dev) * torch.tensor([H, W], device=dev)
-        angle = _uniform(generator, (B, k, S), 0.0, 2 * math.pi, dev)
-        length = _uniform(generator, (B, k, S), l_lo, l_hi, dev) * side
-        width = _uniform(generator, (B, k), w_lo, w_hi, dev) * side
-        steps = torch.stack((torch.sin(angle), torch.cos(angle)), -1) * length[..., None]  # [B, k, S, 2]
-        verts = torch.cat((start, start + steps.cumsum(2)), dim=2)  # [B, k, S + 1, 2] (row, col)
-        verts = torch.minimum(verts.clamp_min(0.0), torch.tensor([H, W], device=dev, dtype=verts.dtype))
-        a, b = verts[:, :, :-1], verts[:, :, 1:]  # [B, k, S, 2]
-        p = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), -1).reshape(-1, 2)  # [HW, 2]
-        ab = b - a
-        t = ((p[:, None, None, None] - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-9)  # [HW, B, k, S]
-        closest = a + t.clamp(0, 1)[..., None] * ab
-        dist = (p[:, None, None, None] - closest).norm(dim=-1).amin(-1)  # [HW, B, k]
-        stroke = (dist <= width / 2) & use
-        mask = mask | stroke.permute(1, 2, 0).reshape(B, k, 1, H, W)
+        drawn = brush_strokes(B * k, (H, W), generator=generator, device=dev, strokes=strokes,
+                              segments=stroke_segments, length=stroke_length, thickness=stroke_width,
+                              cover=stroke_cover)
+        mask = mask | (drawn.reshape(B, k, 1, H, W) & use[..., None, None, None])
     mask = mask.contiguous()
     return mask[0] if unbatched else mask
 

@@ -49,7 +49,8 @@ def _parse_value(text: str, current: Any) -> Any:
     if isinstance(current, float):
         return float(text)
     if isinstance(current, tuple):
-        return tuple(int(v) for v in text.strip("()[] ").split(",") if v.strip())
+        kind = float if any(isinstance(v, float) for v in current) else int
+        return tuple(kind(v) for v in text.strip("()[] ").split(",") if v.strip())
     return text
 
 
@@ -72,6 +73,9 @@ def apply_overrides(cfg, overrides: Sequence[str]) -> TrainConfig:
                 raise ConfigError(_unknown(key, cfg))
             target = getattr(target, part)
         names = [f.name for f in dataclasses.fields(target)]
+        if leaf in names and dataclasses.is_dataclass(getattr(target, leaf)) and hasattr(getattr(target, leaf), "preset"):
+            setattr(target, leaf, type(getattr(target, leaf)).preset(text.strip()))  # a named setting: mask=path
+            continue
         if leaf not in names or dataclasses.is_dataclass(getattr(target, leaf)):
             raise ConfigError(_unknown(key, cfg))
         try:

@@ -9,6 +9,7 @@ from pidcrl.image import (
     MARKER_THRESHOLD,
     NON_WHITE_THRESHOLD,
     MarkerStatus,
+    brush_strokes,
     disc_kernel,
     draw_goal,
     draw_heatmap,
@@ -289,6 +290,53 @@ def test_boxes_and_strokes_scale_with_the_image():
     assert (sa > 0.02).all() and (sa < 0.6).all() and 0.05 < sa.mean() < 0.4
     none = make_masks(blank, GU, k=4, generator=gen, random_fraction=0.0, box_prob=0.0, stroke_prob=0.0)
     assert not none.any()
+
+
+def test_brush_strokes_hold_their_cover_range_and_reproduce():
+    for shape in [(32, 32), (24, 32), (64, 64)]:
+        masks = brush_strokes(128, shape, generator=torch.Generator().manual_seed(0))
+        cover = masks.float().mean((-2, -1))
+        assert masks.shape == (128, *shape) and masks.dtype == torch.bool
+        assert (cover >= 0.15).all() and (cover <= 0.5).all()
+        assert torch.equal(masks, brush_strokes(128, shape, generator=torch.Generator().manual_seed(0)))
+        assert not torch.equal(masks, brush_strokes(128, shape, generator=torch.Generator().manual_seed(1)))
+    narrow = brush_strokes(64, (32, 32), generator=torch.Generator().manual_seed(0), cover=(0.2, 0.3))
+    c = narrow.float().mean((-2, -1))
+    assert (c >= 0.2).all() and (c <= 0.3).all()
+    # without the redraw rule some masks fall outside 15-50 %: the rule is what holds the range
+    raw = brush_strokes(128, (32, 32), generator=torch.Generator().manual_seed(0), cover=(0.0, 1.0))
+    rc = raw.float().mean((-2, -1))
+    assert ((rc < 0.15) | (rc > 0.5)).any()
+
+
+def test_brush_strokes_mean_the_same_at_any_resolution():
+    covers = [brush_strokes(256, (n, n), generator=torch.Generator().manual_seed(0), cover=(0.0, 1.0)).float().mean().item()
+              for n in (32, 64)]
+    assert covers[0] == pytest.approx(covers[1], rel=0.15)
+    # one straight stroke of width w (a fraction of the side) across the image: about w * side pixels wide
+    one = brush_strokes(64, (64, 64), generator=torch.Generator().manual_seed(0), strokes=(1, 1), segments=(1, 1),
+                        thickness=(0.0625, 0.0625), cover=(0.0, 1.0))
+    widest = one.sum(-1).float().amax()  # pixels of a row crossed by the stroke (>= its width)
+    assert widest >= 4
+
+
+def test_strokes_run_off_the_image_and_are_clipped():
+    # segments far longer than the image: a stroke crosses it and leaves it
+    masks = brush_strokes(64, (32, 32), generator=torch.Generator().manual_seed(0), strokes=(1, 1), segments=(1, 1),
+                          cover=(0.0, 1.0))
+    touches_border = masks[:, 0].any(-1) | masks[:, -1].any(-1) | masks[:, :, 0].any(-1) | masks[:, :, -1].any(-1)
+    assert touches_border.all()
+
+
+def test_reference_masks_hold_the_path_and_strokes_beyond_it():
+    imgs = heatmaps_with_goals()
+    kw = dict(random_fraction=0.0, dilate=0, stroke_prob=1.0, strokes=(4, 8), stroke_segments=(1, 5),
+              stroke_length=(1.5625, 2.34375), stroke_width=(0.03125, 0.0625), stroke_cover=(0.15, 0.5))
+    masks = make_masks(imgs, GU, k=8, generator=torch.Generator().manual_seed(0), **kw)
+    drawn = non_white(imgs)[:, None, None].expand_as(masks)
+    assert masks[drawn].all()
+    off_path = (masks & ~drawn).float().mean((-3, -2, -1))
+    assert (off_path > 0.05).all()  # strokes reach where the agent has not been
 
 
 def test_mask_errors():

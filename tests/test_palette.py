@@ -8,6 +8,7 @@ from pidcrl.image import MarkerStatus, draw_goal, draw_heatmap, make_masks, non_
 from pidcrl.mazes import MAZES
 from pidcrl.overrides import ConfigError, apply_overrides
 from pidcrl.palette import (
+    MaskConfig,
     NoiseSchedule,
     Palette,
     PaletteCheckpointError,
@@ -240,7 +241,7 @@ def test_training_batch_marks_next_goal_inside_mask(tmp_path):
 def test_tiny_model_overfits_and_inpaints_the_marker(tmp_path):
     data = line_dataset(tmp_path / "d", n=4)
     cfg = tiny_config(resolution=16, steps=1500, batch_size=4, lr=2e-3, warmup_steps=10, ema_decay=0.95,
-                      holdout_fraction=0.0, **{"mask.random_fraction": 0.0, "sampling.steps": 10,
+                      holdout_fraction=0.0, **{"mask": "path", "mask.random_fraction": 0.0, "sampling.steps": 10,
                                                "unet.base_channels": 16})
     path = train_palette(cfg, data, tmp_path / "run", progress=False)
     palette = load_palette(path, U)
@@ -288,6 +289,63 @@ def test_checkpoint_refusals(tmp_path):
     torch.save({"format": "something else"}, tmp_path / "other.pt")
     with pytest.raises(PaletteCheckpointError, match="not a Palette checkpoint"):
         load_palette(tmp_path / "other.pt")
+
+
+def test_mask_presets_and_their_overrides():
+    cfg = PaletteConfig()
+    assert cfg.mask == MaskConfig.preset("reference") and cfg.mask.strokes == (4, 8)
+    assert cfg.mask.stroke_cover == (0.15, 0.5) and cfg.mask.dilate == 0 and cfg.mask.random_fraction == 0.0
+    path = apply_overrides(PaletteConfig(), ["mask=path"]).mask
+    assert (path.dilate, path.random_fraction, path.stroke_prob, path.box_prob) == (2, 0.05, 0.0, 0.0)
+    cover = apply_overrides(PaletteConfig(), ["mask.stroke_cover=0.2,0.3"]).mask.stroke_cover
+    assert cover == (0.2, 0.3)
+    with pytest.raises(ConfigError, match="unknown mask 'paht'"):
+        apply_overrides(PaletteConfig(), ["mask=paht"])
+    with pytest.raises(ConfigError, match="stroke_cover"):
+        apply_overrides(PaletteConfig(), ["mask.stroke_cover=0.6,0.2"]).validate()
+
+
+def test_training_masks_are_the_inference_masks_plus_the_marker():
+    palette = Palette(U, tiny_config(resolution=32))
+    episodes = load_trajectories(line_dataset_for_masks())
+    heat = palette.heatmaps(episodes["positions"])
+    _, train_masks, _ = training_batch(palette, episodes, torch.Generator().manual_seed(3))
+    infer = palette.masks(heat, k=1, generator=torch.Generator().manual_seed(3))[:, 0]
+    square = palette.masks(torch.ones_like(heat), k=1, generator=torch.Generator().manual_seed(3),
+                           goals=episodes["next_goal"])[:, 0]
+    blank = palette.masks(torch.ones_like(heat), k=1, generator=torch.Generator().manual_seed(3))[:, 0]
+    marker = square & ~blank  # the marker's square alone (same strokes on both)
+    assert marker.any() and torch.equal(train_masks, infer | marker)
+    # one function: the model's masks are make_masks with the stored settings
+    direct = make_masks(heat, palette.geometry, k=1, generator=torch.Generator().manual_seed(3),
+                        **palette.config.mask.kwargs())[:, 0]
+    assert torch.equal(direct, infer)
+
+
+def line_dataset_for_masks():
+    import tempfile
+    from pathlib import Path
+
+    return line_dataset(Path(tempfile.mkdtemp()) / "d", n=6)
+
+
+def test_checkpoints_keep_the_mask_they_were_trained_with(tmp_path):
+    ref = Palette(U, tiny_config(**{"mask.stroke_cover": "0.2,0.4"}))
+    assert load_palette(ref.save(tmp_path / "ref.pt")).config.mask == ref.config.mask
+    # a checkpoint written before the stroke settings existed (its mask has five keys) was trained
+    # with the path mask, and loads with it
+    old = Palette(U, tiny_config(mask="path"))
+    state = old.state()
+    state["config"]["mask"] = {k: state["config"]["mask"][k]
+                               for k in ("dilate", "random_fraction", "box_prob", "stroke_prob", "mask_goal")}
+    torch.save(state, tmp_path / "old.pt")
+    loaded = load_palette(tmp_path / "old.pt")
+    assert loaded.config.mask == MaskConfig.preset("path")
+    heat = loaded.heatmaps(torch.zeros(1, 5, 2))
+    a = loaded.masks(heat, k=4, generator=torch.Generator().manual_seed(0))
+    b = make_masks(heat, loaded.geometry, k=4, generator=torch.Generator().manual_seed(0), dilate=2,
+                   random_fraction=0.05)  # the path mask's call before the reference mask existed
+    assert torch.equal(a, b)
 
 
 def test_bf16_sampling_runs_and_keeps_known_pixels():

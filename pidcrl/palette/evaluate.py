@@ -7,6 +7,11 @@ times and the candidate goals are compared with the teacher's goal of episode ``
 * ``distance_mean`` / ``distance_min``: distance from the teacher's next goal, mean over valid
   candidates and best valid candidate per episode, averaged over episodes;
 * ``diversity``: mean pairwise distance between an episode's valid candidates;
+* ``goal_in_mask``: share of the inference masks that hold the teacher's next goal (its pixel);
+  the sampler keeps every unmasked pixel, so a goal outside the mask cannot be drawn;
+* ``valid_off_path``: share of the valid candidates whose pixel is not on the episode's path
+  (the undilated heatmap's non-white pixels: where the agent has not been);
+* ``valid_new_cell``: share of the valid candidates in a maze cell the episode never entered;
 * ``latency_ms``: wall time of one call (``k`` candidates of one heatmap), median over calls;
 * ``status_*``: fraction of candidates per :class:`~pidcrl.image.MarkerStatus`.
 """
@@ -22,7 +27,7 @@ import torch
 from tensordict import TensorDict
 
 from pidcrl.dataset import load_trajectories
-from pidcrl.image import MarkerStatus, to_uint8
+from pidcrl.image import MarkerStatus, non_white, to_uint8
 from pidcrl.palette.model import Palette, SamplerConfig, load_palette
 from pidcrl.palette.train import select_episodes, split_episodes
 
@@ -48,7 +53,8 @@ def evaluate_palette(
     gen = torch.Generator().manual_seed(seed)
     heat = palette.heatmaps(episodes["positions"])
     target = episodes["next_goal"].float()
-    goals, valid, status, times = [], [], [], []
+    goals, valid, status, times, in_mask = [], [], [], [], []
+    t_idx, _ = palette.geometry.pixel_index(target)  # [N, 2]
     it = range(episodes.shape[0])
     if progress:
         from tqdm.auto import tqdm
@@ -61,7 +67,21 @@ def evaluate_palette(
         goals.append(out["goals"][0])
         valid.append(out["valid"][0])
         status.append(out["status"][0])
+        in_mask.append(out["masks"][0, :, 0, t_idx[i, 0], t_idx[i, 1]])
     goals, valid, status = torch.stack(goals), torch.stack(valid), torch.stack(status)
+    # where the agent has been: the undilated path's pixels, and the maze cells it entered
+    g_idx, _ = palette.geometry.pixel_index(goals.nan_to_num(0.0))  # [N, k, 2]
+    path = non_white(heat)  # [N, H, W]
+    on_path = path[torch.arange(len(goals))[:, None], g_idx[..., 0], g_idx[..., 1]]
+    spec = palette.spec
+    rows, cols = spec.shape
+    cr, cc = spec.cell_of(episodes["positions"].numpy())
+    visited = np.zeros((len(goals), rows, cols), dtype=bool)
+    ok = (cr >= 0) & (cr < rows) & (cc >= 0) & (cc < cols)
+    visited[np.nonzero(ok)[0], cr[ok], cc[ok]] = True
+    gr, gc = spec.cell_of(goals.nan_to_num(0.0).numpy())
+    gr, gc = np.clip(gr, 0, rows - 1), np.clip(gc, 0, cols - 1)
+    new_cell = torch.as_tensor(~visited[np.arange(len(goals))[:, None], gr, gc])
     dist = (goals - target[:, None]).norm(dim=-1)  # [N, k]
     dist_valid = torch.where(valid, dist, torch.nan)
     has = valid.any(1)
@@ -76,6 +96,9 @@ def evaluate_palette(
         "distance_mean": dist_valid[has].nanmean(1).mean().item() if has.any() else float("nan"),
         "distance_min": dist_valid[has].nan_to_num(float("inf")).amin(1).mean().item() if has.any() else float("nan"),
         "diversity": div[both.sum((1, 2)) > 0].mean().item() if (both.sum((1, 2)) > 0).any() else float("nan"),
+        "goal_in_mask": torch.stack(in_mask).float().mean().item(),
+        "valid_off_path": (~on_path & valid).sum().item() / max(1, int(valid.sum())),
+        "valid_new_cell": (new_cell & valid).sum().item() / max(1, int(valid.sum())),
         "latency_ms": 1000 * statistics.median(times),
     }
     for s in MarkerStatus:

@@ -27,7 +27,7 @@ from pidcrl.overrides import ConfigError, config_from_dict
 from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
 from pidcrl.palette.unet import PaletteUNet, UNetConfig
 
-__all__ = ["MaskConfig", "SamplerConfig", "PaletteConfig", "Palette", "load_palette", "PaletteCheckpointError",
+__all__ = ["MaskConfig", "MASK_PRESETS", "SamplerConfig", "PaletteConfig", "Palette", "load_palette", "PaletteCheckpointError",
            "CHECKPOINT_FORMAT", "cpu_has_bf16", "use_bf16"]
 
 CHECKPOINT_FORMAT = "pidcrl-palette"
@@ -43,11 +43,29 @@ class PaletteCheckpointError(CheckpointError):
 class MaskConfig:
     """Inpainting masks (:func:`pidcrl.image.make_masks`), the same at training and inference.
 
+    The defaults are the reference implementation's masks (``shared/reference.md`` section 3):
+    the UNION of the path (every non-white pixel), 4-8 long brush strokes redrawn until they
+    cover 15-50 % of the image, and a small box in 13 % of the masks. The sampler keeps every
+    unmasked pixel, so a goal can appear only inside the mask: the strokes are what lets the
+    model draw a goal beyond the explored region. Named settings (:data:`MASK_PRESETS`, chosen
+    with ``--palette-set mask=<name>``): ``reference`` (the default) and ``path`` (the path
+    dilated by 2 pixels plus 5 % isolated pixels, this project's mask before the reference's was
+    read; checkpoints saved without the stroke settings load with it).
+
     Attributes:
         dilate: path dilation in pixels (room around the path where a goal can be drawn).
         random_fraction: probability that any other pixel is masked.
         box_prob: probability that a mask also gets a random box.
-        stroke_prob: probability that a mask also gets a brush stroke.
+        box_size: ``(min, max)`` side of the box as a fraction of each image side.
+        stroke_prob: probability that a mask also gets brush strokes.
+        strokes: ``(min, max)`` strokes per mask.
+        stroke_segments: ``(min, max)`` straight segments per stroke.
+        stroke_length: ``(min, max)`` segment length, as a fraction of the larger image side
+            (the reference's 100-150 pixels at 64: segments cross the image and are clipped).
+        stroke_width: ``(min, max)`` stroke width, as a fraction of the larger image side
+            (the reference's 2-4 pixels at 64).
+        stroke_cover: ``(min, max)`` share of the image one mask's strokes must cover (redrawn
+            otherwise).
         mask_goal: at training, also mask the target marker's square (the paper's training mask:
             the path of the marked image, marker included). Without it the training mask comes
             from the marker-free heatmap exactly as at inference, but then only the markers that
@@ -57,11 +75,46 @@ class MaskConfig:
             against 38 % (4-step DDIM) with ``mask_goal`` (docs/benchmarks.md).
     """
 
-    dilate: int = 2
-    random_fraction: float = 0.05
-    box_prob: float = 0.0
-    stroke_prob: float = 0.0
+    dilate: int = 0
+    random_fraction: float = 0.0
+    box_prob: float = 0.13
+    box_size: tuple[float, float] = (0.1, 0.1)
+    stroke_prob: float = 1.0
+    strokes: tuple[int, int] = (4, 8)
+    stroke_segments: tuple[int, int] = (1, 5)
+    stroke_length: tuple[float, float] = (1.5625, 2.34375)
+    stroke_width: tuple[float, float] = (0.03125, 0.0625)
+    stroke_cover: tuple[float, float] = (0.15, 0.5)
     mask_goal: bool = True
+
+    @classmethod
+    def preset(cls, name: str) -> "MaskConfig":
+        """The named mask setting ``name`` (:data:`MASK_PRESETS`)."""
+        if name not in MASK_PRESETS:
+            raise ConfigError(f"unknown mask {name!r}; known: {', '.join(MASK_PRESETS)}")
+        return cls(**MASK_PRESETS[name])
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`pidcrl.image.make_masks` (all but ``mask_goal``)."""
+        d = dataclasses.asdict(self)
+        d.pop("mask_goal")
+        return d
+
+    def validate(self) -> "MaskConfig":
+        try:
+            make_masks(torch.ones(3, 8, 8), PixelGeometry(height=8, width=8, pixel_size=0.125, x_min=0.0, y_max=1.0),
+                       generator=torch.Generator(), **self.kwargs())
+        except ValueError as err:
+            raise ConfigError(f"mask: {err}") from None
+        return self
+
+
+#: Named mask settings: ``reference`` (the reference implementation's union of path, strokes and
+#: box; the default) and ``path`` (path dilated by 2 pixels and 5 % isolated pixels).
+MASK_PRESETS: dict[str, dict[str, Any]] = {
+    "reference": {},
+    "path": dict(dilate=2, random_fraction=0.05, box_prob=0.0, stroke_prob=0.0),
+}
 
 
 @dataclass
@@ -174,6 +227,7 @@ class PaletteConfig:
         if not (self.footprint > 0 and self.marker_size > 0):
             raise ConfigError("footprint and marker_size must be positive")
         _check_sampler(self.sampling, self.schedule.num_timesteps)
+        self.mask.validate()
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -248,9 +302,8 @@ class Palette:
     def masks(self, heatmaps: Tensor, *, k: int, generator: torch.Generator, goals: Tensor | None = None) -> Tensor:
         """``k`` masks per heatmap ``[B, 3, H, W]`` -> bool ``[B, k, 1, H, W]`` (the config's settings)."""
         m = self.config.mask
-        return make_masks(heatmaps, self.geometry, generator=generator, k=k, dilate=m.dilate,
-                          random_fraction=m.random_fraction, box_prob=m.box_prob, stroke_prob=m.stroke_prob,
-                          goals=goals, goal_size=self.config.marker_size)
+        return make_masks(heatmaps, self.geometry, generator=generator, k=k, goals=goals,
+                          goal_size=self.config.marker_size, **self.config.mask.kwargs())
 
     @torch.no_grad()
     def inpaint(
@@ -328,6 +381,16 @@ class Palette:
                 "Palette.geometry (the checkpoint's resolution)")
 
 
+def upgrade_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A saved :class:`PaletteConfig` dict in today's layout: a checkpoint written before the
+    brush-stroke settings existed (its mask has no ``stroke_cover``) was trained with the
+    ``path`` mask, and keeps it."""
+    mask = config.get("mask")
+    if isinstance(mask, dict) and "stroke_cover" not in mask:
+        config = dict(config, mask={**dataclasses.asdict(MaskConfig.preset("path")), **mask})
+    return config
+
+
 def load_palette(path: str | Path, spec: MazeSpec | str | None = None) -> Palette:
     """Loads a Palette checkpoint (an inference ``palette.pt`` or a resumable training checkpoint).
 
@@ -348,6 +411,7 @@ def load_palette(path: str | Path, spec: MazeSpec | str | None = None) -> Palett
     if state.get("version") != CHECKPOINT_VERSION:
         raise PaletteCheckpointError(f"{path} is Palette checkpoint version {state.get('version')}, this pidcrl "
                                      f"reads version {CHECKPOINT_VERSION}; retrain it with this version")
+    state = dict(state, config=upgrade_config(state.get("config", {})))
     sig = state["maze"]
     try:
         own = get_maze(sig["name"])
