@@ -38,6 +38,8 @@ class TrainConfig:
             (achieved position + U(-r, r)^2, OUTPACE's exploration); 0 disables it.
         random_walk_every: steps between two random-walk goals.
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
+        stop_after_solved: end the run after this many consecutive evaluations at success 1.0
+            (0: run the whole budget); the summary says why the run ended.
         agent: SAC settings.
         aim: AIM settings.
         outpace: OUTPACE settings (used when ``curriculum="outpace"``).
@@ -57,6 +59,7 @@ class TrainConfig:
     random_walk: float = 2.5
     random_walk_every: int = 10
     record: bool = False
+    stop_after_solved: int = 0
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
@@ -79,7 +82,7 @@ class TrainConfig:
             if value <= 0:
                 raise ConfigError(f"{key} must be positive, got {value}; set {key}=<a positive number>")
         for key, value in {"checkpoint_every": self.checkpoint_every, "agent.init_random_frames": self.agent.init_random_frames,
-                           "aim.updates": self.aim.updates}.items():
+                           "aim.updates": self.aim.updates, "stop_after_solved": self.stop_after_solved}.items():
             if value < 0:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
         if self.random_walk < 0 or self.random_walk_every <= 0:

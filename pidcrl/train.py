@@ -193,7 +193,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     )
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
     counters = {"next_eval": cfg.eval_every, "next_aim": cfg.aim.every_frames, "curriculum_time": 0.0,
-                "elapsed": 0.0, "last_success": float("nan")}
+                "eval_time": 0.0, "elapsed": 0.0, "last_success": float("nan"), "solved_streak": 0}
     if state:
         # after every constructor has drawn its random numbers: the generators continue
         # exactly where the checkpointed run left them
@@ -205,7 +205,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     start = time.perf_counter() - counters["elapsed"]
     bar = tqdm(total=cfg.total_steps, initial=collected, disable=not progress, unit="step",
                desc=f"{spec.name} seed {cfg.seed}")
-    for data in (collector if collected < cfg.total_steps else ()):
+    def solved() -> bool:
+        return 0 < cfg.stop_after_solved <= counters["solved_streak"]
+
+    for data in (collector if collected < cfg.total_steps and not solved() else ()):
         episodes = data.select(*STORED_KEYS).reshape(-1)  # env-major: whole episodes, in order
         replay.extend(episodes)
         aim_buffer.extend(episodes)
@@ -242,8 +245,11 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
 
         while collected >= counters["next_eval"]:
+            t0 = time.perf_counter()
             result = evaluate(eval_env, agent.policy, max_steps=spec.horizon)
+            counters["eval_time"] += time.perf_counter() - t0
             counters["last_success"] = result["success_rate"]
+            counters["solved_streak"] = counters["solved_streak"] + 1 if result["success_rate"] >= 1.0 else 0
             row = {"step": counters["next_eval"], **result, "train_success": episode_success.float().mean().item(),
                    "wall_time_s": round(time.perf_counter() - start, 3)}
             _write_rows(eval_path, [[row[c] for c in EVAL_COLUMNS]])
@@ -258,6 +264,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             saved_step = collected
         bar.update(data.numel())
         bar.set_postfix(success=f"{counters['last_success']:.2f}", fps=f"{collected / (time.perf_counter() - start):.0f}")
+        if solved():
+            break
     bar.close()
     collector.shutdown()
     if recorder is not None:
@@ -267,7 +275,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         _save(run_dir, cfg, parts, collected, counters)
     (run_dir / "summary.json").write_text(json.dumps(
         {"steps": collected, "wall_time_s": round(counters["elapsed"], 3),
+         "stopped": (f"solved: {cfg.stop_after_solved} consecutive evaluations at success 1.0" if solved()
+                     else "step budget"),
          "curriculum_time_s": round(counters["curriculum_time"], 3),
+         "eval_time_s": round(counters.get("eval_time", 0.0), 3),
          **({"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {})}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
@@ -391,6 +402,8 @@ def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> 
 
 def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
     # through JSON, so tuples and lists (a config read back from config.json) compare equal
+    # a key the run's config lacks (added to pidcrl after it started) counts at its default
+    saved = TrainConfig.from_dict(saved).to_dict()
     saved, given = json.loads(json.dumps(saved)), json.loads(json.dumps(given))
     saved.pop("total_steps"), given.pop("total_steps")
     if saved != given:

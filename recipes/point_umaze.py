@@ -19,7 +19,9 @@ from pidcrl.curricula.pidcrl import PIDCRLConfig
 from pidcrl.palette import PaletteConfig
 from pidcrl.recipe import Recipe, run_recipe
 
-# PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral).
+# PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral); evaluation
+# every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
+# 1.0 compare with its curves and Table I.
 RECIPE = Recipe(
     agent=TrainConfig(maze="PointUMaze", total_steps=40_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0),
                       pidcrl=PIDCRLConfig(selector="average")),

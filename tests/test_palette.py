@@ -357,3 +357,25 @@ def test_bf16_sampling_runs_and_keeps_known_pixels():
     m = out["masks"][0].expand(3, 3, *palette.geometry.shape)
     assert torch.equal(out["images"][0][~m], heat.expand(3, -1, -1, -1)[~m])
     assert set(out["status"].flatten().tolist()) <= {int(s) for s in MarkerStatus}
+
+
+def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_path):
+    from pidcrl.palette.evaluate import evaluate_palette
+
+    episodes = load_trajectories(line_dataset(tmp_path / "d", n=4))  # runs along the bottom corridor
+    palette = Palette(U, tiny_config(resolution=32, mask="path", **{"mask.random_fraction": 0.0}))
+    real = palette.propose
+
+    def fixed(heat, *, k, generator, sampling=None):  # one candidate on the path, one in the unvisited top cell
+        out = real(heat, k=k, generator=generator, sampling=sampling)
+        out["goals"] = torch.tensor([[[1.0, 0.0], [0.0, 8.0]]]).expand(heat.shape[0], k, 2)
+        out["valid"] = torch.ones(heat.shape[0], k, dtype=torch.bool)
+        return out
+
+    palette.propose = fixed
+    metrics, _ = evaluate_palette(palette, episodes, k=2)
+    assert metrics["goal_in_mask"] == 1.0  # the next goal is the run's end, on the masked path
+    assert metrics["valid_off_path"] == 0.5 and metrics["valid_new_cell"] == 0.5
+    far = episodes.clone()
+    far["next_goal"] = torch.tensor([0.0, 8.0]).expand(4, 2).clone()
+    assert evaluate_palette(palette, far, k=2)[0]["goal_in_mask"] == 0.0

@@ -157,3 +157,37 @@ def test_cli_render(tmp_path):
 def test_console_script_is_installed():
     res = subprocess.run([sys.executable, "-m", "pidcrl.cli", "mazes"], capture_output=True, text=True, check=True)
     assert "PointUMaze" in res.stdout
+
+
+def test_stop_after_solved_ends_the_run_and_says_why(tmp_path, monkeypatch):
+    import pidcrl.train as train_mod
+
+    rates = iter([1.0, 0.0, 1.0, 1.0, 1.0, 1.0])  # a streak of 1, broken, then 2 in a row ends it
+    real = train_mod.evaluate
+
+    def scripted(*args, **kwargs):
+        return {**real(*args, **kwargs), "success_rate": next(rates)}
+
+    monkeypatch.setattr(train_mod, "evaluate", scripted)
+    cfg = tiny_config("total_steps=1200", "eval_every=100", "stop_after_solved=2", "checkpoint_every=0")
+    rows = _rows(train(cfg, tmp_path / "run", progress=False))
+    assert [r["success_rate"] for r in rows] == ["1.0", "0.0", "1.0", "1.0"]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["steps"] == 400 and summary["stopped"].startswith("solved: 2 consecutive")
+    assert summary["eval_time_s"] > 0
+    full = tiny_config("total_steps=200", "eval_every=100", "checkpoint_every=0")
+    monkeypatch.setattr(train_mod, "evaluate", real)
+    train(full, tmp_path / "budget", progress=False)
+    assert json.loads((tmp_path / "budget" / "summary.json").read_text())["stopped"] == "step budget"
+
+
+def test_resume_accepts_a_run_started_before_a_config_key_existed(tmp_path):
+    train(tiny_config(), tmp_path / "run", progress=False)
+    path = tmp_path / "run" / "checkpoint.pt"
+    state = load_checkpoint(path)
+    del state["config"]["stop_after_solved"]  # as written by a pidcrl without that key
+    torch.save(state, path)
+    train(tiny_config("total_steps=600"), tmp_path / "run", resume=True, progress=False)
+    assert [r["step"] for r in _rows(tmp_path / "run" / "eval.csv")] == ["200", "400", "600"]
+    with pytest.raises(ConfigError, match="stop_after_solved"):  # a non-default value is still a different run
+        train(tiny_config("total_steps=800", "stop_after_solved=3"), tmp_path / "run", resume=True, progress=False)
