@@ -37,6 +37,11 @@ class TrainConfig:
         random_walk: after reaching its goal, a training episode goes on with random-walk goals
             (achieved position + U(-r, r)^2, OUTPACE's exploration); 0 disables it.
         random_walk_every: steps between two random-walk goals.
+        random_walk_anchor: ``"agent"`` (the walk centres on the agent's position, OUTPACE's) or
+            ``"candidates"`` (on the curriculum's candidate nearest the agent, the reference's
+            PIDCRL loop; curricula without candidates fall back on the agent).
+        random_walk_resample_on_reach: also resample a random-walk goal as soon as it is reached
+            (the reference's PIDCRL loop).
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         stop_after_solved: end the run after this many consecutive evaluations at success 1.0
             (0: run the whole budget); the summary says why the run ended.
@@ -58,6 +63,8 @@ class TrainConfig:
     num_threads: int = 2
     random_walk: float = 2.5
     random_walk_every: int = 10
+    random_walk_anchor: str = "agent"
+    random_walk_resample_on_reach: bool = False
     record: bool = False
     stop_after_solved: int = 0
     agent: SACConfig = field(default_factory=SACConfig)
@@ -87,6 +94,8 @@ class TrainConfig:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
         if self.random_walk < 0 or self.random_walk_every <= 0:
             raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
+        if self.random_walk_anchor not in ("agent", "candidates"):
+            raise ConfigError(f"random_walk_anchor must be 'agent' or 'candidates', got {self.random_walk_anchor!r}")
         self.agent.validate()
         if self.aim.her_strategy not in ("future", "final", "episode", "random"):
             raise ConfigError(f"aim.her_strategy must be future, final, episode or random, got {self.aim.her_strategy!r}")

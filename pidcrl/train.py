@@ -161,7 +161,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace, pidcrl=cfg.pidcrl)
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
     goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
-                                    seed=cfg.seed)
+                                    resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)
     goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
     env.append_transform(goal_transform)
     parts = _RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, aim_buffer=aim_buffer,
@@ -220,7 +220,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         torch.set_num_threads(cfg.num_threads)  # PIDCRL's inpainting is a batch of k images: 2 threads help
         next_goals = curriculum.next_goals(data, networks)
         torch.set_num_threads(1)
-        goal_transform.set_goals(next_goals)
+        goal_transform.set_goals(next_goals, curriculum.walk_anchors() if cfg.random_walk_anchor == "candidates" else None)
         counters["curriculum_time"] += time.perf_counter() - t0
         _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
                                  for i, (g, ok) in enumerate(zip(goals, episode_success))))
@@ -314,7 +314,7 @@ class _RunParts:
             "replay": _buffer_state(self.replay),
             "aim_buffer": _buffer_state(self.aim_buffer),
             "curriculum": self.curriculum.state_dict(),
-            "goal_transform": {"goals": self.goal_transform.goals.clone(),
+            "goal_transform": {"goals": self.goal_transform.goals.clone(), "anchors": self.goal_transform.anchors,
                                "generator": self.goal_transform.generator.get_state()},
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
                     "env": _env_rng(self.env).bit_generator.state,
@@ -333,7 +333,7 @@ class _RunParts:
         _load_buffer_state(self.replay, state["replay"])
         _load_buffer_state(self.aim_buffer, state["aim_buffer"])
         self.curriculum.load_state_dict(state["curriculum"])
-        self.goal_transform.set_goals(state["goal_transform"]["goals"])
+        self.goal_transform.set_goals(state["goal_transform"]["goals"], state["goal_transform"].get("anchors"))
         self.goal_transform.generator.set_state(state["goal_transform"]["generator"])
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])

@@ -187,6 +187,30 @@ def test_random_walk_goals_after_success():
     torch.testing.assert_close(td["desired_goal"][0, 0], torch.tensor([0.0, 0.0]))
 
 
+def test_random_walk_centres_on_the_nearest_anchor_and_resamples_when_reached():
+    env = make_env(U, num_envs=1, seed=0)
+    t = CurriculumGoal(U, random_walk=0.2, random_walk_every=50, resample_on_reach=True, seed=0)
+    env.append_transform(t)
+    check_env_specs(env)
+    anchors = torch.tensor([[[8.0, 8.0], [1.0, 1.0], [float("nan"), float("nan")], [8.0, 0.0]]])
+    t.set_goals(torch.tensor([[0.0, 0.0]]), anchors)  # the agent starts on its goal
+    still = lambda td: td.set("action", torch.zeros(1, 2))  # noqa: E731
+    td = env.rollout(20, still, break_when_any_done=False)
+    g = td["next", "desired_goal"][0]
+    assert ((g - torch.tensor([1.0, 1.0])).abs() <= 0.2 + 1e-5).all()  # around the nearest anchor, not the agent
+    assert not (g - td["next", "achieved_goal"][0]).norm(dim=-1).le(0.5).any()  # never reached: not resampled
+    assert (g == g[0]).all()
+    # a walk goal next to the agent is reached at once and resampled at every step
+    t.set_goals(torch.tensor([[0.0, 0.0]]), torch.tensor([[[0.0, 0.0]]]))
+    td = env.rollout(5, still, break_when_any_done=False)
+    g = td["next", "desired_goal"][0]
+    assert (g[1:] != g[:-1]).any(-1).all()
+    # without anchors the walk centres on the agent (the default)
+    t.set_goals(torch.tensor([[0.0, 0.0]]))
+    td = env.rollout(5, still, break_when_any_done=False)
+    assert ((td["next", "desired_goal"][0] - td["next", "achieved_goal"][0]).abs() <= 0.2 + 1e-5).all()
+
+
 def test_shipped_teacher_dataset_loads():
     from pathlib import Path
 

@@ -90,8 +90,11 @@ def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
     cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=4, selector=selector), seed=0)
     torch.testing.assert_close(cur.initial_goals(2), torch.tensor([U.goal] * 2))
     episodes = env.rollout(30, agent.actor)
+    assert cur.walk_anchors() is None
     goals = cur.next_goals(episodes, nets)
     assert goals.shape == (2, 2) and torch.isfinite(goals).all()
+    anchors = cur.walk_anchors()  # the valid candidates of that call, NaN elsewhere
+    assert anchors.shape == (2, 4, 2) and int(torch.isfinite(anchors).all(-1).sum()) == cur.valid
     assert U.in_bounds(goals.double().numpy()).all()
     td = cur.propose(episodes, nets)
     assert td["candidate_goals"].shape == (2, 4, 2) and td["curriculum_goal"].shape == (2, 2)

@@ -58,6 +58,11 @@ class Curriculum(abc.ABC):
         """Goals ``[B, 2]`` for the next episodes, given the finished episodes ``[B, T]``
         (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...)."""
 
+    def walk_anchors(self) -> torch.Tensor | None:
+        """Points ``[B, n, 2]`` (NaN: none) the random walk after success may centre on
+        (``random_walk_anchor="candidates"``): PIDCRL's last candidates; ``None`` for others."""
+        return None
+
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}
 

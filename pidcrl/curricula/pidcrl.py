@@ -118,6 +118,7 @@ class PIDCRL(Curriculum):
         self.valid = 0
         self.time_s = 0.0
         self._last: torch.Tensor | None = None
+        self._candidates: torch.Tensor | None = None  # [B, k, 2] of the last call, NaN where invalid
         self._selector_state = None  # (generator state, fallbacks) restored from a checkpoint
 
     @property
@@ -160,8 +161,13 @@ class PIDCRL(Curriculum):
         self.candidates += td["candidate_valid"].numel()
         self.valid += int(td["candidate_valid"].sum())
         self._last = self.spec.clip_to_bounds(td["curriculum_goal"].float())
+        self._candidates = torch.where(td["candidate_valid"][..., None], td["candidate_goals"].float(), torch.nan)
         self.time_s += time.perf_counter() - t0
         return self._last.clone()
+
+    def walk_anchors(self) -> torch.Tensor | None:
+        """The valid candidates of the last inpainting call ``[B, k, 2]`` (NaN elsewhere)."""
+        return None if self._candidates is None else self._candidates.clone()
 
     def stats(self) -> dict[str, float]:
         """Counters for the run summary."""
@@ -171,7 +177,7 @@ class PIDCRL(Curriculum):
     def state_dict(self) -> dict:
         state = super().state_dict()
         state.update(batches=self.batches, calls=self.calls, candidates=self.candidates, valid=self.valid,
-                     last=self._last, inpainting_generator=self.inpainting.generator.get_state(),
+                     last=self._last, candidates_last=self._candidates, inpainting_generator=self.inpainting.generator.get_state(),
                      selector_generator=None if self.selector is None else self.selector.generator.get_state(),
                      fallbacks=self.fallbacks)
         return state
@@ -180,6 +186,7 @@ class PIDCRL(Curriculum):
         super().load_state_dict(state)
         self.batches, self.calls = state["batches"], state["calls"]
         self.candidates, self.valid, self._last = state["candidates"], state["valid"], state["last"]
+        self._candidates = state.get("candidates_last")
         self.inpainting.generator.set_state(state["inpainting_generator"])
         if state["selector_generator"] is not None:
             self._selector_state = (state["selector_generator"], state["fallbacks"])

@@ -23,6 +23,9 @@ class CurriculumGoal(Transform):
     With ``random_walk > 0`` (OUTPACE's exploration after success), a copy that has reached its
     curriculum goal goes on with a random-walk goal: its achieved position + U(-r, r)^2, clipped
     to the goal bounds and resampled every ``random_walk_every`` steps, until the episode ends.
+    With anchors (:meth:`set_goals`; PIDCRL passes its candidates, as the reference did) the walk
+    is centred on the anchor nearest the agent instead of on the agent; with
+    ``resample_on_reach`` a walk goal is also resampled as soon as it is reached.
 
     Args:
         spec: the maze (its final goal is the initial curriculum goal, its distance threshold
@@ -35,12 +38,13 @@ class CurriculumGoal(Transform):
         success_key: the success flag.
         random_walk: half-width ``r`` of the random-walk goals after success (0: none).
         random_walk_every: steps between two random-walk goals.
+        resample_on_reach: also resample a random-walk goal when it is reached.
         seed: seed of the random-walk goals.
     """
 
     def __init__(self, spec: MazeSpec, *, goal_key="desired_goal", achieved_goal_key="achieved_goal",
                  reward_key="reward", success_key="is_success", random_walk: float = 0.0,
-                 random_walk_every: int = 10, seed: int = 0):
+                 random_walk_every: int = 10, resample_on_reach: bool = False, seed: int = 0):
         super().__init__(in_keys=[], out_keys=[])
         if random_walk < 0 or random_walk_every <= 0:
             raise ValueError("random_walk must be >= 0 and random_walk_every > 0")
@@ -48,13 +52,17 @@ class CurriculumGoal(Transform):
         self.goal_key, self.achieved_goal_key = goal_key, achieved_goal_key
         self.reward_key, self.success_key = reward_key, success_key
         self.random_walk, self.random_walk_every = float(random_walk), int(random_walk_every)
+        self.resample_on_reach = bool(resample_on_reach)
         self.generator = torch.Generator().manual_seed(seed)
         self.register_buffer("goals", torch.tensor(spec.goal, dtype=torch.float32))
+        self.anchors: torch.Tensor | None = None  # [num_envs, n, 2] walk centres (NaN: none), or None
         self._walk_steps: torch.Tensor | None = None  # per copy: steps since success, -1 before it
 
-    def set_goals(self, goals: torch.Tensor) -> None:
-        """Goals ``[2]`` or ``[num_envs, 2]`` for the next episodes."""
+    def set_goals(self, goals: torch.Tensor, anchors: torch.Tensor | None = None) -> None:
+        """Goals ``[2]`` or ``[num_envs, 2]`` for the next episodes, and optionally the points
+        ``[num_envs, n, 2]`` (NaN rows ignored) their random walks after success centre on."""
         self.goals = torch.as_tensor(goals, dtype=torch.float32).clone()
+        self.anchors = None if anchors is None else torch.as_tensor(anchors, dtype=torch.float32).clone()
 
     def _goals_for(self, like: torch.Tensor) -> torch.Tensor:
         return self.goals.to(like.device).expand_as(like).clone()
@@ -92,11 +100,22 @@ class CurriculumGoal(Transform):
         self._walk_steps[walking] += 1
         self._walk_steps[~walking & success.cpu()] = 0
         resample = (self._walk_steps >= 0) & (self._walk_steps % self.random_walk_every == 0)
+        if self.resample_on_reach:
+            resample |= walking & success.cpu()
         if not resample.any():
             return goal.clone()
         noise = (torch.rand(achieved.shape, generator=self.generator) * 2 - 1) * self.random_walk
-        walk = self.spec.clip_to_bounds(achieved.cpu() + noise).to(goal.device)
+        walk = self.spec.clip_to_bounds(self._walk_centre(achieved.cpu()) + noise).to(goal.device)
         return torch.where(resample.to(goal.device)[..., None], walk, goal)
+
+    def _walk_centre(self, achieved: torch.Tensor) -> torch.Tensor:
+        """The anchor nearest each copy's position (the position itself without anchors)."""
+        if self.anchors is None:
+            return achieved
+        anchors = self.anchors.expand(*achieved.shape[:-1], *self.anchors.shape[-2:])
+        dist = (anchors - achieved[..., None, :]).norm(dim=-1).nan_to_num(float("inf"))  # [..., n]
+        nearest = anchors.gather(-2, dist.argmin(-1)[..., None, None].expand(*dist.shape[:-1], 1, 2))[..., 0, :]
+        return torch.where(torch.isfinite(dist).any(-1)[..., None], nearest, achieved)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
