@@ -102,6 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           "several of them separated by commas (pooled under one label)")
     p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and success.png")
     p_report.add_argument("--title", default="")
+    p_report.add_argument("--reference", action="append", default=[], metavar="LABEL=GLOB",
+                          help="evaluation CSVs to draw dashed beside the runs, e.g. the reference implementation's: "
+                          "'PIDCRL (reference)=docs/results/reference/nmaze__mean__*.csv' (repeatable)")
 
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
@@ -131,11 +134,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "report":
             from pidcrl.report import write_report
 
-            groups = {}
-            for item in args.runs:
-                label, _, directory = item.rpartition("=") if "=" in item else (Path(item).name, "", item)
-                groups[label] = directory
-            print(f"wrote {write_report(groups, args.out, title=args.title)}")
+            def labelled(items):
+                out = {}
+                for item in items:
+                    label, _, directory = item.rpartition("=") if "=" in item else (Path(item).name, "", item)
+                    out[label] = directory
+                return out
+
+            print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference))}")
         elif args.command == "train":
             _run(TrainConfig(maze=args.maze), args)
         elif args.command == "mazes":

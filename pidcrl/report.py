@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import glob
 import json
 from pathlib import Path
 from typing import Sequence
@@ -17,20 +18,28 @@ __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
 
 
 def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of a numeric CSV with a header (``eval.csv``, ``curriculum.csv``) as float arrays."""
+    """Columns of a numeric CSV with a header (``eval.csv``, ``curriculum.csv``) as float arrays.
+
+    The reference implementation's evaluation files (``shared/reference-results``: columns
+    ``episode, episode_reward, episode_success_rate, step``) read as well: their
+    ``episode_success_rate`` is this project's ``success_rate``."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return {}
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    if "success_rate" not in cols and "episode_success_rate" in cols:
+        cols["success_rate"] = cols["episode_success_rate"]
+    return cols
 
 
 
 def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "",
-                        metric: str = "success_rate") -> Path:
+                        metric: str = "success_rate", dashed: Sequence[str] = (), max_step: float | None = None) -> Path:
     """Plots an ``eval.csv`` column (the success rate by default) against steps, one line per
     group (mean over its ``eval.csv`` files, with a +-std band where a group has several
-    seeds). Seeds are cut to the shortest."""
+    seeds). Seeds are cut to the shortest. Groups named in ``dashed`` (the reference
+    implementation's curves) are drawn dashed; ``max_step`` limits the x axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,21 +48,24 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
     for label, paths in groups.items():
         runs = [read_csv_columns(p) for p in paths]
-        runs = [r for r in runs if r]
+        runs = [r for r in runs if r and metric in r]
         if not runs:
             continue
         n = min(len(r["step"]) for r in runs)
         steps = runs[0]["step"][:n]
         values = np.stack([r[metric][:n] for r in runs])
         mean, std = values.mean(0), values.std(0)
-        ax.plot(steps, mean, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        line, = ax.plot(steps, mean, label=f"{label} ({len(runs)} run{'s' if len(runs) > 1 else ''})",
+                        linestyle="--" if label in dashed else "-")
         if len(runs) > 1:
             lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
-            ax.fill_between(steps, lo, hi, alpha=0.25)
+            ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
     ax.set_xlabel("environment steps")
     ax.set_ylabel(metric.replace("_", " "))
     if metric == "success_rate":
         ax.set_ylim(-0.02, 1.02)
+    if max_step:
+        ax.set_xlim(0, max_step)
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
@@ -108,6 +120,8 @@ def find_runs(directory: str | Path | Sequence[str | Path]) -> list[Path]:
         directory = directory.split(",")
     if not isinstance(directory, (str, Path)):
         return [p for d in directory for p in find_runs(d)]
+    if any(c in str(directory) for c in "*?["):  # a glob of CSV files (the reference's curves)
+        return sorted(Path(p) for p in glob.glob(str(directory)))
     directory = Path(directory)
     if (directory / "eval.csv").is_file():
         return [directory / "eval.csv"]
@@ -119,7 +133,7 @@ def _summary(paths: Sequence[Path]) -> dict:
     reached = [h for h in hits if h is not None]
     columns = [c for c in map(read_csv_columns, paths) if c]
     final = [c["success_rate"][-1] for c in columns]
-    wall = [c["wall_time_s"][-1] for c in columns]
+    wall = [c["wall_time_s"][-1] for c in columns if "wall_time_s" in c]
     share = []  # fraction of the run's wall time spent in the curriculum (summary.json)
     for p in paths:
         summary = Path(p).parent / "summary.json"
@@ -130,23 +144,30 @@ def _summary(paths: Sequence[Path]) -> dict:
     return {"hits": hits, "reached": reached, "final": final, "wall": wall, "share": share}
 
 
-def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str | Path, *, title: str = "") -> Path:
+def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str | Path, *, title: str = "",
+                 references: dict[str, str | Path | Sequence[str | Path]] | None = None) -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
     seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
     (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and
     ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
     there, as in the paper's Table I; final success; wall time; the share of it spent in the
-    curriculum). Returns ``report.md``'s path."""
+    curriculum). ``references`` (label -> CSV files or a glob of them, for example the reference
+    implementation's evaluation curves) are drawn dashed on the same axes, up to the longest of
+    this project's runs, and get rows of their own in the table. Returns ``report.md``'s path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = {label: find_runs(d) for label, d in groups.items()}
-    plot_success_curves(runs, out / "success.png", title=title)
+    ours = [c["step"][-1] for paths in runs.values() for c in map(read_csv_columns, paths) if c]
+    refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
+    curves = {**runs, **refs}
+    plot_success_curves(curves, out / "success.png", title=title, dashed=list(refs),
+                        max_step=max(ours) if ours and refs else None)
     plot_success_curves(runs, out / "final_distance.png", title=title, metric="final_distance")
     lines = [f"# {title or 'Report'}", "", "![success](success.png) ![final distance](final_distance.png)", "",
              "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) "
              "| curriculum share of wall time |",
              "|---|---|---|---|---|---|---|"]
-    for label, paths in runs.items():
+    for label, paths in curves.items():
         s = _summary(paths)
         if s["reached"] and len(s["reached"]) == len(paths):
             steps = f"{np.mean(s['reached']):,.0f} +- {np.std(s['reached']):,.0f}"
@@ -159,6 +180,9 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
         wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
         share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"
         lines.append(f"| {label} | {len(paths)} | {steps} | {per_seed} | {final} | {wall} | {share} |")
+    if refs:
+        lines += ["", f"Dashed, and rows {', '.join(refs)}: curves given with `--reference` (each run's evaluation "
+                  "file as it was shipped, its whole length in the table, drawn up to this report's longest run)."]
     pictures = []
     for label, paths in runs.items():  # the curriculum goals of each method's first seed (paper Fig. 5)
         run = Path(paths[0]).parent if paths else None

@@ -50,3 +50,23 @@ def test_curriculum_picture(tmp_path):
             w.writerow([step, 0, step / 400, 0.0, 0])
     out = plot_curriculum_goals(path, get_maze("PointUMaze"), tmp_path / "c.png")
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_report_draws_the_reference_curves_beside_the_runs(tmp_path):
+    _eval_csv(tmp_path / "ours" / "seed0" / "eval.csv", [0, 1, 1])
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    for run, curve in (("a", [0, 0, 0, 1, 1]), ("b", [0, 0, 1, 1, 1])):  # the reference's own file layout
+        with open(ref / f"nmaze__mean__{run}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["episode", "episode_reward", "episode_success_rate", "step"])
+            for i, s in enumerate(curve):
+                w.writerow([10.0 * i, 0.0, s, 1000 * i])
+    assert steps_to_success(ref / "nmaze__mean__a.csv") == 3000
+    assert len(find_runs(str(ref / "nmaze__mean__*.csv"))) == 2
+    assert main(["report", f"ours={tmp_path / 'ours'}", "--reference", f"ref={ref / 'nmaze__mean__*.csv'}",
+                 "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| ours | 1 | 2,000 +- 0 | 2,000 |" in md
+    assert f"| ref | 2 | {np.mean([3000, 2000]):,.0f} +- {np.std([3000, 2000]):,.0f} | 3,000, 2,000 |" in md
+    assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
