@@ -42,6 +42,9 @@ class TrainConfig:
             PIDCRL loop; curricula without candidates fall back on the agent).
         random_walk_resample_on_reach: also resample a random-walk goal as soon as it is reached
             (the reference's PIDCRL loop).
+        random_walk_buffer: share of every SAC batch drawn from a buffer of their own that holds
+            the random-walk transitions (which then stay out of the main and AIM buffers; the
+            reference: 0.2); 0: every transition in one buffer.
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         stop_after_solved: end the run after this many consecutive evaluations at success 1.0
             (0: run the whole budget); the summary says why the run ended.
@@ -65,6 +68,7 @@ class TrainConfig:
     random_walk_every: int = 10
     random_walk_anchor: str = "agent"
     random_walk_resample_on_reach: bool = False
+    random_walk_buffer: float = 0.0
     record: bool = False
     stop_after_solved: int = 0
     agent: SACConfig = field(default_factory=SACConfig)
@@ -94,6 +98,8 @@ class TrainConfig:
                 raise ConfigError(f"{key} must be >= 0, got {value}")
         if self.random_walk < 0 or self.random_walk_every <= 0:
             raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
+        if not 0.0 <= self.random_walk_buffer < 1.0:
+            raise ConfigError(f"random_walk_buffer must be in [0, 1) (a share of each batch), got {self.random_walk_buffer}")
         if self.random_walk_anchor not in ("agent", "candidates"):
             raise ConfigError(f"random_walk_anchor must be 'agent' or 'candidates', got {self.random_walk_anchor!r}")
         self.agent.validate()

@@ -40,7 +40,7 @@ from pidcrl.report import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["train", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
-           "training_batches", "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
+           "training_batches", "split_random_walk", "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
 STORED_KEYS = [
@@ -54,25 +54,32 @@ CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
 
-def sample_batches(buffer, n: int, batch_size: int, *, prepare=None):
+def sample_batches(buffer, n: int, batch_size: int, *, prepare=None, walk_buffer=None, walk_share: float = 0.0):
     """``n`` independent batches from one buffer call: one sample of ``n * batch_size``
     transitions, shuffled (HER relabels the head of a sample), passed through ``prepare``
-    (``TensorDict -> TensorDict``, per-transition work done once for all ``n`` batches) and split."""
+    (``TensorDict -> TensorDict``, per-transition work done once for all ``n`` batches) and split.
+    With a non-empty ``walk_buffer``, a ``walk_share`` of the transitions come from it instead
+    (one sample of it, shuffled in with the rest)."""
     if n <= 0:
         return []
-    big = buffer.sample(n * batch_size)
+    k = int(round(n * batch_size * walk_share)) if walk_buffer is not None and len(walk_buffer) else 0
+    big = buffer.sample(n * batch_size - k)
+    if k:
+        big = torch.cat([big, walk_buffer.sample(k)])
     big = big[torch.randperm(len(big))]
     if prepare is not None:
         big = prepare(big)
     return big.split(batch_size)
 
 
-def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, success_threshold: float | None = None):
+def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, success_threshold: float | None = None,
+                     walk_buffer=None, walk_share: float = 0.0):
     """The ``n`` SAC batches of one learner phase, each transition's reward and flags set once
     for all of them (the AIM potential does not change during the phase): the next goal set to
     the transition's goal (so a random-walk switch does not leak into the bootstrap), success
     marked terminal when ``success_threshold`` is given (:func:`mark_success_terminal`), and
-    the AIM reward (:meth:`AIMLoss.reward`)."""
+    the AIM reward (:meth:`AIMLoss.reward`). ``walk_buffer`` and ``walk_share``: see
+    :func:`sample_batches`."""
 
     def prepare(batch):
         batch.set_(("next", "desired_goal"), batch["desired_goal"])
@@ -80,7 +87,22 @@ def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, succ
             mark_success_terminal(batch, success_threshold)
         return aim_loss.reward(batch)
 
-    return sample_batches(buffer, n, batch_size, prepare=prepare)
+    return sample_batches(buffer, n, batch_size, prepare=prepare, walk_buffer=walk_buffer, walk_share=walk_share)
+
+
+def split_random_walk(episodes):
+    """Whole episodes ``[B, T]`` -> ``(curriculum, walk)`` transitions, each flat and in episode
+    order: ``walk`` are the steps after success, whose goal is a random-walk goal (it differs
+    from the episode's first goal). The last curriculum step before a walk is marked truncated
+    (and done), so that each part stores whole segments and HER's future goals stay inside them."""
+    goals = episodes["desired_goal"]
+    walk = (goals != goals[:, :1]).any(-1)  # [B, T]
+    end = ~walk & torch.cat([walk[:, 1:], torch.zeros_like(walk[:, :1])], 1)
+    curriculum = episodes[~walk]  # boolean indexing copies: the input is left as it was
+    cut = end[~walk]
+    for key in (("next", "truncated"), ("next", "done")):
+        curriculum[key][cut] = True
+    return curriculum, episodes[walk]
 
 
 def mark_success_terminal(batch, threshold: float) -> None:
@@ -158,13 +180,15 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     agent = make_sac_agent(env, spec, cfg.agent)
     aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
     replay = make_her_replay_buffer(spec, cfg.agent)
+    walk_buffer = make_her_replay_buffer(spec, cfg.agent) if cfg.random_walk_buffer > 0 else None
     curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace, pidcrl=cfg.pidcrl)
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
     goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
                                     resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)
     goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
     env.append_transform(goal_transform)
-    parts = _RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, aim_buffer=aim_buffer,
+    parts = _RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, walk_buffer=walk_buffer,
+                      aim_buffer=aim_buffer,
                       curriculum=curriculum, goal_transform=goal_transform, env=env, eval_env=eval_env)
 
     collected = state["step"] if state else 0
@@ -209,9 +233,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         return 0 < cfg.stop_after_solved <= counters["solved_streak"]
 
     for data in (collector if collected < cfg.total_steps and not solved() else ()):
-        episodes = data.select(*STORED_KEYS).reshape(-1)  # env-major: whole episodes, in order
-        replay.extend(episodes)
-        aim_buffer.extend(episodes)
+        if walk_buffer is None:
+            episodes = data.select(*STORED_KEYS).reshape(-1)  # env-major: whole episodes, in order
+            replay.extend(episodes)
+            aim_buffer.extend(episodes)
+        else:  # random-walk transitions in their own buffer, and out of AIM's
+            episodes, walks = split_random_walk(data.select(*STORED_KEYS))
+            replay.extend(episodes)
+            aim_buffer.extend(episodes)
+            if walks.shape[0]:  # (TensorDict.numel() of an empty batch is 1)
+                walk_buffer.extend(walks)
         collected += data.numel()
         episode_success = data["next", "is_success"].any(-1)
 
@@ -236,7 +267,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             metrics = {}
             batches = training_batches(replay, int(data.numel() * cfg.agent.utd_ratio), batch_size=cfg.agent.batch_size,
                                        aim_loss=aim_loss,
-                                       success_threshold=spec.distance_threshold if cfg.agent.terminal_on_success else None)
+                                       success_threshold=spec.distance_threshold if cfg.agent.terminal_on_success else None,
+                                       walk_buffer=walk_buffer, walk_share=cfg.random_walk_buffer)
             for batch in batches:
                 metrics.update(agent.update(batch))
             _check_finite(metrics, run_dir, collected)
@@ -295,6 +327,7 @@ class _RunParts:
     aim_loss: AIMLoss
     aim_optim: torch.optim.Optimizer
     replay: ReplayBuffer
+    walk_buffer: ReplayBuffer | None
     aim_buffer: ReplayBuffer
     curriculum: Curriculum
     goal_transform: CurriculumGoal
@@ -312,6 +345,7 @@ class _RunParts:
             "aim_loss": self.aim_loss.state_dict(),
             "aim_optim": self.aim_optim.state_dict(),
             "replay": _buffer_state(self.replay),
+            "walk_buffer": None if self.walk_buffer is None else _buffer_state(self.walk_buffer),
             "aim_buffer": _buffer_state(self.aim_buffer),
             "curriculum": self.curriculum.state_dict(),
             "goal_transform": {"goals": self.goal_transform.goals.clone(), "anchors": self.goal_transform.anchors,
@@ -331,6 +365,8 @@ class _RunParts:
         self.aim_loss.load_state_dict(state["aim_loss"])
         self.aim_optim.load_state_dict(state["aim_optim"])
         _load_buffer_state(self.replay, state["replay"])
+        if self.walk_buffer is not None:
+            _load_buffer_state(self.walk_buffer, state["walk_buffer"])
         _load_buffer_state(self.aim_buffer, state["aim_buffer"])
         self.curriculum.load_state_dict(state["curriculum"])
         self.goal_transform.set_goals(state["goal_transform"]["goals"], state["goal_transform"].get("anchors"))

@@ -195,3 +195,37 @@ def test_training_batches_prepare_every_transition_as_a_per_batch_loop():
     torch.manual_seed(3)
     plain = training_batches(rb, 6, batch_size=40, aim_loss=aim)
     assert not any(b["next", "terminated"].any() for b in plain)
+
+
+def test_split_random_walk_keeps_whole_segments_in_order():
+    from pidcrl.train import split_random_walk
+
+    a, b = _episode(6).clone(), _episode(6).clone()
+    walk_goals = torch.tensor([[1.0, 1.0], [2.0, 2.0], [2.0, 2.0]])  # after success at step 2 of episode a
+    a["desired_goal"][3:] = walk_goals
+    data = torch.stack([a, b])  # [2, 6]: env-major, like a collector batch
+    cur, walk = split_random_walk(data)
+    assert cur.shape == (9,) and walk.shape == (3,)
+    torch.testing.assert_close(cur["achieved_goal"][:, 0], torch.tensor([0, 1, 2, 0, 1, 2, 3, 4, 5.0]))
+    torch.testing.assert_close(walk["desired_goal"], walk_goals)
+    # the curriculum part of a ends at step 2 (truncated, not terminated); each walk ends with its episode
+    assert cur["next", "truncated"].flatten().tolist() == [False, False, True, False, False, False, False, False, True]
+    assert cur["next", "done"].flatten().tolist() == cur["next", "truncated"].flatten().tolist()
+    assert not cur["next", "terminated"].any()
+    assert walk["next", "done"].flatten().tolist() == [False, False, True]
+    assert not data["next", "truncated"][0, 2]  # the collector's batch is left as it was
+
+
+def test_sample_batches_draw_a_share_from_the_walk_buffer():
+    spec = get_maze("PointUMaze")
+    rb = make_her_replay_buffer(spec, SACConfig(her_ratio=0.0, buffer_size=1000))
+    walks = make_her_replay_buffer(spec, SACConfig(her_ratio=0.0, buffer_size=1000))
+    for _ in range(10):
+        rb.extend(_episode(10))
+        walks.extend(_episode(10, goal=(-1.0, -1.0)))
+    batches = sample_batches(rb, 4, 50, walk_buffer=walks, walk_share=0.2)
+    from_walks = torch.cat([b["desired_goal"][:, 0] == -1.0 for b in batches])
+    assert len(from_walks) == 200 and int(from_walks.sum()) == 40
+    assert all(0 < int((b["desired_goal"][:, 0] == -1.0).sum()) < 50 for b in batches)  # shuffled in
+    empty = make_her_replay_buffer(spec, SACConfig(buffer_size=10))
+    assert all(len(b) == 50 for b in sample_batches(rb, 2, 50, walk_buffer=empty, walk_share=0.2))

@@ -253,7 +253,7 @@ def test_pidcrl_run_resumes_like_one_long_run(tmp_path):
     """PIDCRL's inpainting and selection generators, and the candidates its random walks centre
     on, are part of the checkpoint."""
     extra = ["curriculum=pidcrl", "record=false", "pidcrl.k=4", "checkpoint_every=200",
-             "random_walk_anchor=candidates", "random_walk_resample_on_reach=true"]
+             "random_walk_anchor=candidates", "random_walk_resample_on_reach=true", "random_walk_buffer=0.2"]
     train(run_config("total_steps=200", *extra), tmp_path / "short", progress=False)
     train(run_config("total_steps=400", *extra), tmp_path / "short", resume=True, progress=False)
     train(run_config("total_steps=400", *extra), tmp_path / "long", progress=False)
