@@ -8,6 +8,8 @@ loss and a buffer of recent transitions to train it on.
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -19,6 +21,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from pidcrl.hardware import cpu_has_bf16, cpu_model
 from pidcrl.mazes import MazeSpec
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
 from pidcrl.objectives import AIMLoss, FastActor, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
@@ -238,6 +241,8 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr),
         config=cfg,
     )
+    if cfg.bf16 and not cpu_has_bf16():
+        _warn_emulated_bf16()
     if cfg.update == "fast":
         agent.fast = FastSACUpdate(
             loss, optim_actor=agent.optim_actor, optim_critic=agent.optim_critic, optim_alpha=agent.optim_alpha,
@@ -246,6 +251,14 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         )
         agent.policy = FastActor(loss)
     return agent
+
+
+@functools.cache
+def _warn_emulated_bf16() -> None:
+    """Once per process: bf16 asked for on a CPU that only emulates it."""
+    warnings.warn(f"agent.bf16=true on a CPU without native bf16 ({cpu_model()}: no amx_bf16 or avx512_bf16 in "
+                  "/proc/cpuinfo): bf16 is emulated there and measured slower than fp32 (0.3-0.6x); set "
+                  "agent.bf16=false", RuntimeWarning, stacklevel=3)
 
 
 class _ActorNet(torch.nn.Module):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.geometry import PixelGeometry
+from pidcrl.hardware import cpu_has_bf16
 from pidcrl.image import MARKER_SIZE, draw_heatmap, make_masks, recover_markers
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.overrides import ConfigError, config_from_dict
@@ -236,17 +236,6 @@ class PaletteConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PaletteConfig":
         return config_from_dict(cls, data)
-
-
-@functools.cache
-def cpu_has_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AMX or AVX512-BF16, read from ``/proc/cpuinfo``);
-    elsewhere bf16 autocast is emulated and slower than fp32."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def use_bf16(requested: bool) -> bool:
