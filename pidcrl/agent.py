@@ -22,7 +22,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from pidcrl.mazes import MazeSpec
 from pidcrl.networks import BoundedLogStdNormalParams, GoalConditionedMLP, observation_scaler, position_scaler
 from pidcrl.objectives import AIMLoss, FastActor, FastSACUpdate, make_aim_potential, sac_batch, sgd_alpha_step
-from pidcrl.overrides import ConfigError
+from pidcrl.overrides import AT_LEAST_ONE, FINITE, NON_NEGATIVE, POSITIVE, UNIT, ConfigError, Range, check_numbers
 
 __all__ = ["SACConfig", "AIMConfig", "SACAgent", "make_sac_agent", "make_her_replay_buffer", "make_aim", "success_reward"]
 
@@ -89,10 +89,17 @@ class SACConfig:
             raise ConfigError("agent.bf16 needs the fast update: set agent.update=fast")
         if self.alpha_update not in ("sgd", "adam"):
             raise ConfigError(f"agent.alpha_update must be 'sgd' or 'adam', got {self.alpha_update!r}")
-        if not 0.0 <= self.her_ratio <= 1.0:
-            raise ConfigError(f"agent.her_ratio must be in [0, 1], got {self.her_ratio}")
-        if self.utd_ratio <= 0:
-            raise ConfigError(f"agent.utd_ratio must be positive, got {self.utd_ratio}")
+        check_numbers(self, "agent.", hidden=AT_LEAST_ONE, batch_size=AT_LEAST_ONE, lr=POSITIVE, gamma=UNIT,
+                      tau=Range(0, 1, open_low=True), alpha_init=POSITIVE, alpha_lr=NON_NEGATIVE, min_alpha=POSITIVE,
+                      max_alpha=POSITIVE, target_entropy=FINITE, log_std_min=FINITE, log_std_max=FINITE,
+                      actor_update_every=AT_LEAST_ONE, utd_ratio=POSITIVE, init_random_frames=NON_NEGATIVE,
+                      buffer_size=AT_LEAST_ONE, her_ratio=UNIT)
+        if not self.min_alpha <= self.alpha_init <= self.max_alpha:
+            raise ConfigError(f"agent.alpha_init={self.alpha_init} must lie in [agent.min_alpha, agent.max_alpha] = "
+                              f"[{self.min_alpha}, {self.max_alpha}]; change one of them")
+        if not self.log_std_min < self.log_std_max:
+            raise ConfigError(f"agent.log_std_min={self.log_std_min} must be below "
+                              f"agent.log_std_max={self.log_std_max}")
         return self
 
 
@@ -127,6 +134,15 @@ class AIMConfig:
     buffer_size: int = 10_000
     her_strategy: str = "random"
     success_bonus: float = 0.0
+
+    def validate(self) -> "AIMConfig":
+        """Checks the values a user can get wrong; raises :class:`ConfigError` naming the fix."""
+        check_numbers(self, "aim.", hidden=AT_LEAST_ONE, penalty_coef=NON_NEGATIVE, margin=NON_NEGATIVE, lr=POSITIVE,
+                      updates=NON_NEGATIVE, every_frames=AT_LEAST_ONE, batch_size=AT_LEAST_ONE,
+                      buffer_size=AT_LEAST_ONE, success_bonus=NON_NEGATIVE)
+        if self.her_strategy not in ("future", "final", "episode", "random"):
+            raise ConfigError(f"aim.her_strategy must be future, final, episode or random, got {self.her_strategy!r}")
+        return self
 
 
 @dataclass
@@ -306,7 +322,7 @@ def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACCon
     AIM is trained on relabelled goals too (``config.her_strategy``), so that the reward it
     gives SAC's relabelled batches comes from goals it has seen.
     """
-    cfg = config or AIMConfig()
+    cfg = (config or AIMConfig()).validate()
     loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin,
                    success_bonus=cfg.success_bonus, success_threshold=spec.distance_threshold)
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)

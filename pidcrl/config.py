@@ -12,10 +12,9 @@ from typing import Any
 from pidcrl.agent import AIMConfig, SACConfig
 from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
 from pidcrl.mazes import get_maze
-from pidcrl.overrides import ConfigError, _tuples, apply_overrides
+from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, _tuples, apply_overrides, check_numbers
 
 __all__ = ["TrainConfig", "apply_overrides", "ConfigError", "CURRICULA"]
-
 
 
 @dataclass
@@ -78,40 +77,21 @@ class TrainConfig:
             get_maze(self.maze)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        positive = {
-            "total_steps": self.total_steps, "num_envs": self.num_envs, "eval_every": self.eval_every,
-            "eval_episodes": self.eval_episodes, "num_threads": self.num_threads,
-            "agent.batch_size": self.agent.batch_size, "agent.buffer_size": self.agent.buffer_size,
-            "agent.actor_update_every": self.agent.actor_update_every, "aim.batch_size": self.aim.batch_size,
-            "aim.every_frames": self.aim.every_frames, "aim.buffer_size": self.aim.buffer_size,
-        }
-        for key, value in positive.items():
-            if value <= 0:
-                raise ConfigError(f"{key} must be positive, got {value}; set {key}=<a positive number>")
-        for key, value in {"checkpoint_every": self.checkpoint_every, "agent.init_random_frames": self.agent.init_random_frames,
-                           "aim.updates": self.aim.updates, "stop_after_solved": self.stop_after_solved}.items():
-            if value < 0:
-                raise ConfigError(f"{key} must be >= 0, got {value}")
-        if self.random_walk < 0 or self.random_walk_every <= 0:
-            raise ConfigError("random_walk must be >= 0 and random_walk_every positive")
+        check_numbers(self, seed=SEED, total_steps=AT_LEAST_ONE, num_envs=AT_LEAST_ONE, eval_every=AT_LEAST_ONE,
+                      eval_episodes=AT_LEAST_ONE, checkpoint_every=NON_NEGATIVE, num_threads=AT_LEAST_ONE,
+                      random_walk=NON_NEGATIVE, random_walk_every=AT_LEAST_ONE, stop_after_solved=NON_NEGATIVE)
         if self.random_walk_anchor not in ("agent", "candidates"):
             raise ConfigError(f"random_walk_anchor must be 'agent' or 'candidates', got {self.random_walk_anchor!r}")
-        self.agent.validate()
-        if self.aim.her_strategy not in ("future", "final", "episode", "random"):
-            raise ConfigError(f"aim.her_strategy must be future, final, episode or random, got {self.aim.her_strategy!r}")
         if self.logger not in ("csv", "tensorboard"):
             raise ConfigError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}")
         if self.curriculum not in CURRICULA:
             close = difflib.get_close_matches(self.curriculum, CURRICULA, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown curriculum {self.curriculum!r}.{hint} Known: {', '.join(CURRICULA)}")
-        if self.outpace.classifier not in ("kernel", "meta_nml"):
-            raise ConfigError(f"outpace.classifier must be 'kernel' or 'meta_nml', got {self.outpace.classifier!r}")
-        for key in ("pool_size", "stride", "refresh_every", "top_k"):
-            if getattr(self.outpace, key) <= 0:
-                raise ConfigError(f"outpace.{key} must be positive, got {getattr(self.outpace, key)}")
-        if self.curriculum == "pidcrl":
-            self.pidcrl.validate()
+        self.agent.validate()
+        self.aim.validate()
+        self.outpace.validate()
+        self.pidcrl.validate()
         return self
 
     def to_dict(self) -> dict[str, Any]:

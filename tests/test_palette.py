@@ -195,7 +195,7 @@ def test_max_step_selects_the_early_episodes(tmp_path):
     assert early.shape[0] == 4 and early["step"].max() == 200 and early["meta"]["maze"] == U.name
     with pytest.raises(ConfigError, match="first episode ends at step 100; raise max_step"):
         select_episodes(data, 50)
-    with pytest.raises(ConfigError, match="max_step must be >= 0"):
+    with pytest.raises(ConfigError, match="max_step must be an integer >= 0"):
         tiny_config(max_step=-1).validate()
 
 

@@ -135,7 +135,7 @@ def test_pidcrl_config_errors(checkpoint):
         PIDCRLConfig(selector="best").validate()
     with pytest.raises(ConfigError, match="does not exist"):
         PIDCRLConfig(checkpoint="/no/such/palette.pt").validate()
-    with pytest.raises(ConfigError, match="k >= 1"):
+    with pytest.raises(ConfigError, match="pidcrl.k must be an integer >= 1"):
         PIDCRLConfig(k=0).validate()
     with pytest.raises(PaletteCheckpointError, match="ships no Palette checkpoint for PointSpiralMaze"):
         make_curriculum("pidcrl", MAZES["PointSpiralMaze"], pidcrl=PIDCRLConfig())

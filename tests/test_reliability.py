@@ -1,5 +1,6 @@
-"""Issue 7: resume after a kill, checkpoint fallback, numerical guards, determinism, and bad
-input that gets one clear error and changes no file."""
+"""Issues 7 and 16: resume after a kill, checkpoint fallback, numerical guards, determinism, bad
+input that gets one clear error and changes no file, every numeric config key checked, and a
+failed start that writes nothing."""
 
 import dataclasses
 import hashlib
@@ -167,9 +168,9 @@ BAD_INPUTS = {
     "mistyped key": (lambda run: main(["train", "--out", str(run), "--set", "agent.batchsize=3"]),
                      "Did you mean 'agent.batch_size'"),
     "negative steps": (lambda run: main(["train", "--out", str(run), "--steps", "-5"]),
-                       "total_steps must be positive"),
+                       "total_steps must be an integer >= 1, got -5"),
     "k = 0": (lambda run: main(["train", "--out", str(run), "--set", "curriculum=pidcrl", "--set", "pidcrl.k=0"]),
-              "pidcrl needs k >= 1"),
+              "pidcrl.k must be an integer >= 1, got 0"),
     "kappa <= 0": (lambda run: dataclasses.replace(get_maze("PointUMaze"), distance_threshold=0.0),
                    "distance_threshold .*kappa.* must be positive"),
     "image size": (lambda run: apply_overrides(PaletteConfig(), ["resolution=30"]).validate(),
@@ -181,6 +182,12 @@ BAD_INPUTS = {
     "existing run": (lambda run: main(["train", "--out", str(run), "--steps", "200"]),
                      "already holds a run.*--resume.*--overwrite"),
     "resume nothing": (lambda run: main(["train", "--resume", str(run / "missing")]), "no run to resume"),
+    "negative lr": (lambda run: main(["train", "--out", str(run), "--set", "agent.lr=-1"]),
+                    r"agent.lr must be a finite number > 0, got -1.0; set agent.lr="),
+    "nan lr": (lambda run: main(["train", "--out", str(run), "--set", "agent.lr=nan"]),
+               r"agent.lr must be a finite number > 0, got nan"),
+    "negative seed": (lambda run: main(["train", "--out", str(run), "--seed", "-3"]),
+                      r"seed must be an integer in \[0, 4294967295\], got -3"),
 }
 
 
@@ -198,6 +205,57 @@ def test_bad_input_gets_one_clear_error_and_changes_nothing(case, existing_run, 
         assert text.count("error:") == 1
     assert re.search(message, text), text
     assert snapshot(existing_run) == before
+
+
+def _numeric_keys(cfg, prefix=""):
+    """``(key, value)`` of every numeric field of a nested config (tuples of numbers included)."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _numeric_keys(value, prefix + f.name + ".")
+        elif isinstance(value, (int, float, tuple)) and not isinstance(value, bool):
+            if not isinstance(value, tuple) or (value and all(isinstance(v, (int, float)) for v in value)):
+                yield prefix + f.name, value
+
+
+def _set(cfg, key, value):
+    *path, leaf = key.split(".")
+    for part in path:
+        cfg = getattr(cfg, part)
+    setattr(cfg, leaf, value)
+
+
+@pytest.mark.parametrize("make", [TrainConfig, PaletteConfig], ids=["TrainConfig", "PaletteConfig"])
+def test_every_numeric_key_is_checked_when_the_config_is_loaded(make):
+    """A non-finite number, or a fraction where an integer belongs, in any numeric key of any
+    config is refused by ``validate`` with one message naming that key."""
+    keys = dict(_numeric_keys(make()))
+    assert len(keys) > 20
+    for key, default in keys.items():
+        element = default[0] if isinstance(default, tuple) else default
+        bad = 1.5 if isinstance(element, int) else float("nan")
+        cfg = make()
+        _set(cfg, key, (bad,) * len(default) if isinstance(default, tuple) else bad)
+        with pytest.raises(ConfigError) as err:
+            cfg.validate()
+        assert str(err.value).startswith(f"{key} must be"), (key, str(err.value))
+        assert ("integer" if isinstance(element, int) else "finite") in str(err.value), (key, str(err.value))
+
+
+def test_numeric_ranges_are_checked_with_the_accepted_range_in_the_message():
+    cases = {"agent.lr=-1": r"agent.lr must be a finite number > 0, got -1.0; set agent.lr=<a number > 0>",
+             "seed=-3": r"seed must be an integer in \[0, 4294967295\], got -3",
+             "seed=4294967296": r"seed must be an integer in \[0, 4294967295\], got 4294967296",
+             "agent.her_ratio=1.5": r"agent.her_ratio must be a finite number in \[0, 1\], got 1.5",
+             "agent.hidden=256,0": r"agent.hidden must be integers >= 1, got \(256, 0\); set agent.hidden=<integers >= 1, comma-separated>",
+             "outpace.bandwidth=0": r"outpace.bandwidth must be a finite number > 0, got 0.0",
+             "aim.lr=inf": r"aim.lr must be a finite number > 0, got inf"}
+    for override, message in cases.items():
+        with pytest.raises(ConfigError, match=message):
+            apply_overrides(TrainConfig(), [override]).validate()
+    assert TrainConfig(seed=2**32 - 1).validate().seed == 2**32 - 1
+    with pytest.raises(ConfigError, match=r"unet.dropout must be a finite number in \[0, 1\), got 1.0"):
+        apply_overrides(PaletteConfig(), ["unet.dropout=1"]).validate()
 
 
 def test_bad_checkpoints_and_datasets_are_refused(tmp_path):
@@ -258,3 +316,4 @@ def test_pidcrl_run_resumes_like_one_long_run(tmp_path):
     train(run_config("total_steps=400", *extra), tmp_path / "short", resume=True, progress=False)
     train(run_config("total_steps=400", *extra), tmp_path / "long", progress=False)
     assert curves_without_dataset(tmp_path / "short") == curves_without_dataset(tmp_path / "long")
+

@@ -64,7 +64,7 @@ def test_overrides_and_errors():
         apply_overrides(TrainConfig(), ["agent.batchsize=3"])
     with pytest.raises(ConfigError, match="key=value"):
         apply_overrides(TrainConfig(), ["seed"])
-    with pytest.raises(ConfigError, match="total_steps must be positive"):
+    with pytest.raises(ConfigError, match="total_steps must be an integer >= 1"):
         apply_overrides(TrainConfig(), ["total_steps=-5"]).validate()
     with pytest.raises(ConfigError, match="unknown maze 'PointXMaze'"):
         TrainConfig(maze="PointXMaze").validate()

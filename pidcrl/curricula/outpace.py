@@ -27,6 +27,7 @@ from tensordict import TensorDictBase
 
 from pidcrl.curricula.base import AgentNetworks, Curriculum, episode_positions
 from pidcrl.mazes import MazeSpec
+from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, ConfigError, check_numbers
 
 __all__ = ["OutpaceConfig", "OUTPACE", "KernelGoalClassifier", "candidate_states", "normalise_to_unit"]
 
@@ -64,6 +65,16 @@ class OutpaceConfig:
     max_negatives: int = 2000
     nml_hidden: tuple[int, ...] = (64, 64)
     nml_epochs: int = 20
+
+    def validate(self) -> "OutpaceConfig":
+        """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError` naming the fix."""
+        check_numbers(self, "outpace.", pool_size=AT_LEAST_ONE, stride=AT_LEAST_ONE, refresh_every=AT_LEAST_ONE,
+                      top_k=AT_LEAST_ONE, goal_noise=NON_NEGATIVE, distance_weight=NON_NEGATIVE,
+                      positive_noise=NON_NEGATIVE, bandwidth=POSITIVE, pseudo_count=POSITIVE,
+                      max_negatives=AT_LEAST_ONE, nml_hidden=AT_LEAST_ONE, nml_epochs=AT_LEAST_ONE)
+        if self.classifier not in ("kernel", "meta_nml"):
+            raise ConfigError(f"outpace.classifier must be 'kernel' or 'meta_nml', got {self.classifier!r}")
+        return self
 
 
 def candidate_states(positions: torch.Tensor, *, stride: int = 4) -> torch.Tensor:
@@ -127,9 +138,7 @@ class OUTPACE(Curriculum):
 
     def __init__(self, spec: MazeSpec, config: OutpaceConfig | None = None, *, seed: int = 0):
         super().__init__(spec, seed=seed)
-        self.config = cfg = config or OutpaceConfig()
-        if cfg.top_k <= 0 or cfg.refresh_every <= 0 or cfg.pool_size <= 0 or cfg.stride <= 0:
-            raise ValueError("OUTPACE: pool_size, stride, refresh_every and top_k must be positive")
+        self.config = cfg = (config or OutpaceConfig()).validate()
         self.pool: deque[torch.Tensor] = deque(maxlen=cfg.pool_size)
         self.goal_set: torch.Tensor | None = None  # [top_k, 2] once refreshed
         self.episodes_seen = 0

@@ -24,6 +24,7 @@ from torchrl.envs.transforms import Compose
 
 from pidcrl.curricula.base import AgentNetworks, Curriculum
 from pidcrl.mazes import MazeSpec
+from pidcrl.overrides import AT_LEAST_ONE, FINITE, NON_NEGATIVE, ConfigError, check_numbers
 from pidcrl.palette.model import PaletteCheckpointError, load_palette
 from pidcrl.transforms.goal_selection import SELECTORS, make_selector
 from pidcrl.transforms.heatmap import TrajectoryHeatmap
@@ -59,10 +60,9 @@ class PIDCRLConfig:
     steps: int = 0
 
     def validate(self) -> "PIDCRLConfig":
-        from pidcrl.overrides import ConfigError
-
-        if self.k < 1 or self.every < 1 or self.steps < 0 or not self.temperature >= 0:
-            raise ConfigError(f"pidcrl needs k >= 1, every >= 1, steps >= 0 and temperature >= 0, got {self}")
+        """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError` naming the fix."""
+        check_numbers(self, "pidcrl.", k=AT_LEAST_ONE, every=AT_LEAST_ONE, temperature=NON_NEGATIVE, q_weight=FINITE,
+                      aim_weight=FINITE, steps=NON_NEGATIVE)
         if self.selector not in SELECTORS:
             raise ConfigError(f"unknown pidcrl.selector {self.selector!r}; known: {', '.join(SELECTORS)}")
         if self.sampler not in ("", "ddim", "ddpm"):

@@ -24,6 +24,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from pidcrl.overrides import AT_LEAST_ONE, Range, check_numbers
+
 __all__ = [
     "ScheduleConfig",
     "NoiseSchedule",
@@ -50,8 +52,10 @@ class ScheduleConfig:
 
     def validate(self) -> "ScheduleConfig":
         """Checks the values; raises ``ValueError`` naming the fix."""
-        if self.num_timesteps < 1 or not 0 < self.beta_start <= self.beta_end < 1:
-            raise ValueError(f"ScheduleConfig needs num_timesteps >= 1 and 0 < beta_start <= beta_end < 1, got {self}")
+        unit = Range(0, 1, open_low=True, open_high=True)
+        check_numbers(self, "schedule.", num_timesteps=AT_LEAST_ONE, beta_start=unit, beta_end=unit)
+        if not self.beta_start <= self.beta_end:
+            raise ValueError(f"schedule.beta_start={self.beta_start} must not exceed schedule.beta_end={self.beta_end}")
         return self
 
     def to_dict(self) -> dict:

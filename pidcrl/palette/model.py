@@ -23,7 +23,8 @@ from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.geometry import PixelGeometry
 from pidcrl.image import MARKER_SIZE, draw_heatmap, make_masks, recover_markers
 from pidcrl.mazes import MazeSpec, get_maze
-from pidcrl.overrides import ConfigError, config_from_dict
+from pidcrl.overrides import (AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, SEED, UNIT, ConfigError, Range, check_numbers,
+                              config_from_dict)
 from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
 from pidcrl.palette.unet import PaletteUNet, UNetConfig
 
@@ -101,6 +102,10 @@ class MaskConfig:
         return d
 
     def validate(self) -> "MaskConfig":
+        """Checks the values; raises :class:`~pidcrl.overrides.ConfigError` naming the fix."""
+        check_numbers(self, "mask.", dilate=NON_NEGATIVE, random_fraction=UNIT, box_prob=UNIT, box_size=UNIT,
+                      stroke_prob=UNIT, strokes=NON_NEGATIVE, stroke_segments=AT_LEAST_ONE, stroke_length=NON_NEGATIVE,
+                      stroke_width=POSITIVE, stroke_cover=UNIT)
         try:
             make_masks(torch.ones(3, 8, 8), PixelGeometry(height=8, width=8, pixel_size=0.125, x_min=0.0, y_max=1.0),
                        generator=torch.Generator(), **self.kwargs())
@@ -209,23 +214,16 @@ class PaletteConfig:
             self.schedule.validate()
         except ValueError as err:
             raise ConfigError(str(err)) from None
+        below_one = Range(0, 1, open_high=True)
+        check_numbers(self, resolution=AT_LEAST_ONE, footprint=POSITIVE, marker_size=POSITIVE, steps=AT_LEAST_ONE,
+                      batch_size=AT_LEAST_ONE, lr=POSITIVE, warmup_steps=NON_NEGATIVE, weight_decay=NON_NEGATIVE,
+                      grad_clip=NON_NEGATIVE, marker_weight=POSITIVE, ema_decay=below_one, holdout_fraction=below_one,
+                      max_step=NON_NEGATIVE, checkpoint_every=AT_LEAST_ONE, seed=SEED, num_threads=AT_LEAST_ONE)
         d = self.unet.downsampling
-        if self.resolution <= 0 or self.resolution % max(d, 8):
+        if self.resolution % max(d, 8):
             raise ConfigError(f"resolution={self.resolution} must be a positive multiple of {max(d, 8)} "
                               f"(the UNet halves the image {len(self.unet.channel_mult) - 1} times and the "
                               f"geometry rounds sides to multiples of 8); try {max(8, 8 * round(self.resolution / 8))}")
-        if self.max_step < 0:
-            raise ConfigError(f"max_step must be >= 0 (0: every recorded episode), got {self.max_step}")
-        for key in ("steps", "batch_size", "checkpoint_every", "num_threads"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"{key} must be positive, got {getattr(self, key)}")
-        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and 0 <= self.holdout_fraction < 1):
-            raise ConfigError(f"need lr > 0, 0 <= ema_decay < 1 and 0 <= holdout_fraction < 1, got lr={self.lr}, "
-                              f"ema_decay={self.ema_decay}, holdout_fraction={self.holdout_fraction}")
-        if not self.marker_weight > 0:
-            raise ConfigError(f"marker_weight must be positive, got {self.marker_weight}")
-        if not (self.footprint > 0 and self.marker_size > 0):
-            raise ConfigError("footprint and marker_size must be positive")
         _check_sampler(self.sampling, self.schedule.num_timesteps)
         self.mask.validate()
         return self
@@ -255,10 +253,9 @@ def use_bf16(requested: bool) -> bool:
 
 
 def _check_sampler(s: SamplerConfig, num_timesteps: int) -> None:
+    check_numbers(s, "sampling.", steps=Range(1, num_timesteps))
     if s.sampler not in ("ddim", "ddpm"):
         raise ConfigError(f"sampling.sampler must be 'ddim' or 'ddpm', got {s.sampler!r}")
-    if not 1 <= s.steps <= num_timesteps:
-        raise ConfigError(f"sampling.steps must be in [1, {num_timesteps}], got {s.steps}")
 
 
 def maze_signature(spec: MazeSpec) -> dict[str, Any]:

@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from pidcrl.overrides import AT_LEAST_ONE, Range, check_numbers
+
 __all__ = ["UNetConfig", "PaletteUNet", "timestep_embedding"]
 
 
@@ -43,15 +45,16 @@ class UNetConfig:
 
     def validate(self) -> "UNetConfig":
         """Checks the values; raises ``ValueError`` naming the fix."""
-        self.channel_mult = tuple(int(m) for m in self.channel_mult)
-        if self.base_channels < 1 or not self.channel_mult or min(self.channel_mult) < 1 or self.num_res_blocks < 1:
-            raise ValueError(f"UNetConfig needs base_channels, channel_mult and num_res_blocks >= 1, got {self}")
+        self.channel_mult = tuple(self.channel_mult)
+        check_numbers(self, "unet.", base_channels=AT_LEAST_ONE, channel_mult=AT_LEAST_ONE, num_res_blocks=AT_LEAST_ONE,
+                      attention_heads=AT_LEAST_ONE, dropout=Range(0, 1, open_high=True), groups=AT_LEAST_ONE,
+                      image_channels=AT_LEAST_ONE)
+        if not self.channel_mult:
+            raise ValueError("unet.channel_mult needs at least one level, e.g. unet.channel_mult=1,2,2")
         for m in self.channel_mult:
             if (self.base_channels * m) % self.groups:
                 raise ValueError(f"UNetConfig: groups={self.groups} must divide every level's channels "
                                  f"({self.base_channels} x {self.channel_mult})")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"UNetConfig.dropout must be in [0, 1), got {self.dropout!r}")
         if (self.base_channels * self.channel_mult[-1]) % self.attention_heads:
             raise ValueError(f"UNetConfig.attention_heads={self.attention_heads} must divide the lowest level's "
                              f"{self.base_channels * self.channel_mult[-1]} channels")
