@@ -49,8 +49,10 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
         return [out]
     seeds = args.seed or [base.seed]
     outputs = []
-    for seed in seeds:
-        cfg = apply_overrides(TrainConfig.from_dict(base.to_dict()), overrides + [f"seed={seed}"]).validate()
+    # every seed's config is checked before the first run starts
+    cfgs = [apply_overrides(TrainConfig.from_dict(base.to_dict()), overrides + [f"seed={seed}"]).validate()
+            for seed in seeds]
+    for seed, cfg in zip(seeds, cfgs):
         if args.out is None:
             run_dir = default_run_dir(cfg)
         else:

@@ -11,8 +11,10 @@ from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
 from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
+from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, _tuples, apply_overrides, check_numbers
+from pidcrl.palette.model import PaletteCheckpointError
 
 __all__ = ["TrainConfig", "apply_overrides", "ConfigError", "CURRICULA"]
 
@@ -92,6 +94,11 @@ class TrainConfig:
         self.aim.validate()
         self.outpace.validate()
         self.pidcrl.validate()
+        if self.curriculum == "pidcrl" and not self.pidcrl.checkpoint:
+            try:
+                shipped_checkpoint(get_maze(self.maze))
+            except PaletteCheckpointError as err:
+                raise ConfigError(str(err)) from None
         return self
 
     def to_dict(self) -> dict[str, Any]:

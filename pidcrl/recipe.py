@@ -89,8 +89,10 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
 
     overrides = list(args.overrides) + ([f"total_steps={args.steps}"] if args.steps is not None else [])
     out = []
-    for seed in seeds:
-        cfg = recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
+    # every seed's config is checked before the first run starts
+    cfgs = [recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
+            for seed in seeds]
+    for seed, cfg in zip(seeds, cfgs):
         # PIDCRL runs are filed by their selector: pidcrl-<selector>/seed<n>
         run_dir = root / (folder or f"pidcrl-{cfg.pidcrl.selector}") / f"seed{seed}"
         if skip_existing and (run_dir / "summary.json").exists():

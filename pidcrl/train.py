@@ -92,6 +92,12 @@ def mark_success_terminal(batch, threshold: float) -> None:
     batch.set_(("next", "done"), success | batch["next", "truncated"])
 
 
+def _check_run_dir(run_dir: Path, *, overwrite: bool) -> None:
+    if (run_dir / "config.json").exists() and not overwrite:
+        raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
+                          "continue it or --overwrite to replace it")
+
+
 def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
     """Creates ``run_dir`` and writes ``config.json``.
 
@@ -99,9 +105,7 @@ def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = 
         ConfigError: when ``run_dir`` already holds a run (pass ``overwrite=True`` to replace it).
     """
     run_dir = Path(run_dir)
-    if (run_dir / "config.json").exists() and not overwrite:
-        raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
-                          "continue it or --overwrite to replace it")
+    _check_run_dir(run_dir, overwrite=overwrite)
     run_dir.mkdir(parents=True, exist_ok=True)
     if overwrite:
         for name in ("eval.csv", "curriculum.csv", *CHECKPOINTS, "summary.json", "success.png", "curriculum.png"):
@@ -130,6 +134,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     got after that checkpoint are dropped, so the resumed curve equals an uninterrupted one
     (tested bit for bit). ``cfg`` must equal the run's ``config.json`` except ``total_steps``.
 
+    Nothing is written to ``run_dir`` until every part of the run (envs, agent, curriculum with
+    its Palette checkpoint, collector) has been built: a start that fails leaves the directory
+    as it was, and the corrected call can use it.
+
     Raises:
         ConfigError: for a bad config, or a ``run_dir`` that holds another run (without
             ``overwrite``/``resume``).
@@ -140,10 +148,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     run_dir = Path(run_dir)
     if resume:
         state = load_run_checkpoint(run_dir, cfg)
-        cfg.save(run_dir / "config.json")
     else:
         state = None
-        run_dir = prepare_run_dir(run_dir, cfg, overwrite=overwrite)
+        _check_run_dir(run_dir, overwrite=overwrite)
     spec = get_maze(cfg.maze)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -168,17 +175,6 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
                       curriculum=curriculum, goal_transform=goal_transform, env=env, eval_env=eval_env)
 
     collected = state["step"] if state else 0
-    eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
-    if state:
-        _truncate_after(run_dir, collected)
-    else:
-        _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
-        _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
-    recorder = None
-    if cfg.record:
-        recorder = TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
-        recorder.truncate_after(collected)
-
     # One batch = one episode of every copy, and every batch starts with a reset, so the goals
     # the curriculum picks after a batch are the goals of the next one.
     frames_per_batch = cfg.num_envs * spec.horizon
@@ -191,6 +187,20 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
     )
+
+    # Everything is built: only now does the run write its files.
+    eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
+    if state:
+        cfg.save(run_dir / "config.json")
+        _truncate_after(run_dir, collected)
+    else:
+        prepare_run_dir(run_dir, cfg, overwrite=overwrite)
+        _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
+        _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
+    recorder = None
+    if cfg.record:
+        recorder = TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
+        recorder.truncate_after(collected)
     logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
     counters = {"next_eval": cfg.eval_every, "next_aim": cfg.aim.every_frames, "curriculum_time": 0.0,
                 "eval_time": 0.0, "elapsed": 0.0, "last_success": float("nan"), "solved_streak": 0}

@@ -317,3 +317,64 @@ def test_pidcrl_run_resumes_like_one_long_run(tmp_path):
     train(run_config("total_steps=400", *extra), tmp_path / "long", progress=False)
     assert curves_without_dataset(tmp_path / "short") == curves_without_dataset(tmp_path / "long")
 
+
+# ------------------------------------------- a failed start writes nothing (issue 16)
+# A tiny PIDCRL run: two episodes, no updates, one evaluation episode, two candidates.
+START = ["--steps", "200", "--no-progress"] + [a for item in (
+    "eval_every=200", "eval_episodes=1", "agent.init_random_frames=200", "agent.hidden=32,32", "agent.batch_size=32",
+    "agent.buffer_size=500", "aim.every_frames=100", "aim.updates=1", "aim.batch_size=32", "aim.buffer_size=300",
+    "num_threads=1", "pidcrl.k=2") for a in ("--set", item)]
+
+
+@pytest.fixture(scope="module")
+def palettes(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("palettes")
+    umaze = _palette_checkpoint(folder, "PointUMaze")
+    torn = folder / "torn.pt"
+    torn.write_bytes(umaze.read_bytes()[:500])
+    return {"umaze": umaze, "spiral": _palette_checkpoint(folder, "PointSpiralMaze"), "torn": torn,
+            "missing": folder / "missing.pt"}
+
+
+# name: (recipe, the bad start's extra arguments, the corrected command's, the message)
+FAILED_STARTS = {
+    "agent.lr=-1": ("point_umaze", ["--set", "agent.lr=-1"], [], r"agent.lr must be a finite number > 0, got -1.0"),
+    "agent.lr=nan": ("point_umaze", ["--set", "agent.lr=nan"], [], r"agent.lr must be a finite number > 0, got nan"),
+    "--seed -3": ("point_umaze", ["--seed", "-3"], [], r"seed must be an integer in \[0, 4294967295\], got -3"),
+    "missing checkpoint": ("point_umaze", ["--checkpoint", "{missing}"], ["--checkpoint", "{umaze}"], "does not exist"),
+    "unreadable checkpoint": ("point_umaze", ["--checkpoint", "{torn}"], ["--checkpoint", "{umaze}"],
+                              "unreadable.*truncated"),
+    "maze without a shipped model": ("point_spiralmaze", [], ["--checkpoint", "{spiral}"],
+                                     "ships no Palette checkpoint for PointSpiralMaze"),
+}
+
+
+@pytest.mark.parametrize("case", list(FAILED_STARTS))
+def test_a_failed_start_writes_nothing_and_the_corrected_command_runs_in_its_dir(case, palettes, tmp_path, capsys):
+    import importlib
+
+    from pidcrl.recipe import run_recipe
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    name, bad, good, message = FAILED_STARTS[case]
+    recipe = importlib.import_module(name).RECIPE
+    out = tmp_path / "x"
+    argv = ["pidcrl", "--out", str(out)] + START
+    with pytest.raises(SystemExit) as exit_:
+        run_recipe(recipe, argv + [a.format(**palettes) for a in bad])
+    text = capsys.readouterr().err
+    assert exit_.value.code == 2 and text.count("error:") == 1 and "Traceback" not in text, text
+    assert re.search(message, text), text
+    assert not out.exists(), sorted(out.rglob("*"))  # not a file, not a folder
+    (eval_csv,) = run_recipe(recipe, argv + [a.format(**palettes) for a in good])
+    assert eval_csv.parent.parent.parent == out and (eval_csv.parent / "summary.json").is_file()
+
+
+def test_a_failed_cli_start_leaves_its_directory_free(palettes, tmp_path, capsys):
+    """``train()`` itself builds everything (here: loads the Palette checkpoint) before it writes."""
+    out = tmp_path / "run"
+    argv = ["train", "--out", str(out), "--set", "curriculum=pidcrl"] + START
+    assert main(argv + ["--set", f"pidcrl.checkpoint={palettes['torn']}"]) == 2
+    assert "truncated" in capsys.readouterr().err and not out.exists()
+    assert main(argv + ["--set", f"pidcrl.checkpoint={palettes['umaze']}"]) == 0
+    assert (out / "summary.json").is_file()

@@ -134,14 +134,14 @@ def train_palette(
     train_idx, _ = split_episodes(dataset.shape[0], cfg.holdout_fraction)
     if len(train_idx) == 0:
         raise ConfigError(f"{data} holds {dataset.shape[0]} episodes: nothing left to train on")
-    state = _prepare(out, cfg, resume=resume, overwrite=overwrite)
 
     torch.manual_seed(cfg.seed)
-    palette = Palette(spec, cfg)
+    palette = Palette(spec, cfg)  # checks the image geometry before anything is written
     net = palette.network.train()
     ema = copy.deepcopy(net).eval().requires_grad_(False)
     palette.network = ema
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    state = _prepare(out, cfg, resume=resume, overwrite=overwrite)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, order = 0, torch.zeros(0, dtype=torch.long)
     if state is not None:
