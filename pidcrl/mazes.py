@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["MazeSpec", "MAZES", "get_maze", "register_maze", "parse_rows"]
+__all__ = ["MazeSpec", "MAZES", "ON_REGISTER", "get_maze", "register_maze", "parse_rows"]
 
 Cell = int | str
 
@@ -267,12 +267,25 @@ class MazeSpec:
 
 MAZES: dict[str, MazeSpec] = {}
 
+#: Functions called with every maze :func:`register_maze` adds; :mod:`pidcrl.envs` (imported by
+#: ``import pidcrl``) installs the one that registers its gymnasium ids. A list of callbacks
+#: rather than an import of :mod:`pidcrl.envs` here keeps this module the bottom layer: it knows
+#: nothing of gymnasium, and the paper's mazes below register before any env module exists.
+ON_REGISTER: list[Callable[[MazeSpec], None]] = []
+
 
 def register_maze(spec: MazeSpec, *, overwrite: bool = False) -> MazeSpec:
-    """Adds a maze to :data:`MAZES` (and so to gymnasium, see :mod:`pidcrl.envs`)."""
+    """Adds a maze to :data:`MAZES` and registers its gymnasium ids ``pidcrl/<name>-v0`` (single
+    and vector env; through :data:`ON_REGISTER`), so that ``gym.make`` and ``make_env`` know it.
+
+    Raises:
+        ValueError: a different maze of that name is already registered (without ``overwrite``).
+    """
     if spec.name in MAZES and not overwrite and MAZES[spec.name] != spec:
         raise ValueError(f"a different maze named {spec.name!r} is already registered; pass overwrite=True")
     MAZES[spec.name] = spec
+    for hook in ON_REGISTER:
+        hook(spec)
     return spec
 
 

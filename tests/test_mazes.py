@@ -66,3 +66,27 @@ def test_spec_rejects_start_in_wall():
     with pytest.raises(ValueError, match="start .* is not in free space"):
         MazeSpec(name="bad", maze_map=parse_rows("111 / 101 / 111"), cell_size=4.0, offset=(4.0, 4.0),
                  goal_low=(-2, -2), goal_high=(2, 2), start=(0, 0), goal=(0, 0), horizon=10)
+
+
+def test_register_maze_registers_its_gymnasium_ids():
+    """Once pidcrl is imported, registering a maze is all ``gym.make`` and ``make_env`` need."""
+    import gymnasium as gym
+
+    from pidcrl.envs.torchrl_env import make_env
+    from pidcrl.mazes import register_maze
+
+    spec = MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=50)
+    try:
+        register_maze(spec)
+        env = gym.make("pidcrl/MediumTest-v0")
+        obs, _ = env.reset(seed=0)
+        assert obs["desired_goal"].tolist() == list(spec.goal) and env.spec.max_episode_steps == 50
+        vec = gym.make_vec("pidcrl/MediumTest-v0", num_envs=3, vectorization_mode="vector_entry_point")
+        assert vec.reset(seed=0)[0]["observation"].shape == (3, 6)
+        assert make_env("MediumTest", num_envs=2, seed=0).reset()["observation"].shape == (2, 6)
+        # re-registered with another horizon, the gymnasium id follows
+        register_maze(MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=70), overwrite=True)
+        assert gym.make("pidcrl/MediumTest-v0").spec.max_episode_steps == 70
+    finally:
+        MAZES.pop("MediumTest", None)
+        gym.registry.pop("pidcrl/MediumTest-v0", None)

@@ -1,7 +1,8 @@
 """Environments: the point mazes (gymnasium) and the TorchRL factory.
 
 Importing this module registers ``pidcrl/<MazeName>-v0`` with gymnasium for every maze in
-:data:`pidcrl.mazes.MAZES` (single env, and a native vector env for ``gym.make_vec``).
+:data:`pidcrl.mazes.MAZES` (single env, and a native vector env for ``gym.make_vec``), and for
+every maze :func:`pidcrl.mazes.register_maze` adds afterwards.
 """
 
 from __future__ import annotations
@@ -9,9 +10,10 @@ from __future__ import annotations
 import gymnasium as gym
 
 from pidcrl.envs.point_maze import PointMazeEnv, PointMazeSim, PointMazeVectorEnv, goal_distance
-from pidcrl.mazes import MAZES, MazeSpec
+from pidcrl.mazes import MAZES, ON_REGISTER, MazeSpec
 
-__all__ = ["PointMazeEnv", "PointMazeSim", "PointMazeVectorEnv", "goal_distance", "register_gym_envs", "env_id"]
+__all__ = ["PointMazeEnv", "PointMazeSim", "PointMazeVectorEnv", "goal_distance", "register_gym_env", "register_gym_envs",
+           "env_id"]
 
 
 def env_id(maze: str | MazeSpec) -> str:
@@ -20,19 +22,27 @@ def env_id(maze: str | MazeSpec) -> str:
     return f"pidcrl/{name}-v0"
 
 
+def register_gym_env(spec: MazeSpec) -> None:
+    """Registers ``pidcrl/<name>-v0`` for ``spec`` with gymnasium (again when its horizon changed)."""
+    eid = env_id(spec)
+    if eid in gym.registry:
+        if gym.registry[eid].max_episode_steps == spec.horizon:
+            return
+        del gym.registry[eid]  # a maze re-registered with overwrite=True and another horizon
+    gym.register(
+        id=eid,
+        entry_point="pidcrl.envs.point_maze:PointMazeEnv",
+        vector_entry_point="pidcrl.envs.point_maze:PointMazeVectorEnv",
+        max_episode_steps=spec.horizon,
+        kwargs={"maze": spec.name},
+    )
+
+
 def register_gym_envs() -> None:
     """Registers every maze of :data:`~pidcrl.mazes.MAZES` with gymnasium (idempotent)."""
-    for name, spec in MAZES.items():
-        eid = env_id(name)
-        if eid in gym.registry:
-            continue
-        gym.register(
-            id=eid,
-            entry_point="pidcrl.envs.point_maze:PointMazeEnv",
-            vector_entry_point="pidcrl.envs.point_maze:PointMazeVectorEnv",
-            max_episode_steps=spec.horizon,
-            kwargs={"maze": name},
-        )
+    for spec in MAZES.values():
+        register_gym_env(spec)
 
 
 register_gym_envs()
+ON_REGISTER.append(register_gym_env)  # and every maze registered from now on
