@@ -149,3 +149,12 @@ def test_selector_in_compose_and_on_replay_buffer():
     rb.extend(td)
     sample = rb.sample(4)
     torch.testing.assert_close(sample["curriculum_goal"], torch.tensor([[4.5, 0.0]] * 4))
+
+
+def test_selectors_are_exported_from_pidcrl_transforms():
+    import pidcrl.transforms as transforms
+    from pidcrl.transforms import goal_selection
+
+    for name in ("GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
+                 "SELECTORS", "register_selector", "make_selector"):
+        assert getattr(transforms, name) is getattr(goal_selection, name) and name in transforms.__all__
