@@ -1,4 +1,6 @@
-"""The learner's per-update overheads that session 5 removed, each against what it replaced, in one run.
+"""The learner's per-update overheads removed at commit 555630b (2026-12-16), each against what it
+replaced, in one run. Its figures in ``docs/benchmarks.md`` section 1d were measured on that date
+on the 2-core Intel(R) Xeon(R) Processor dev machine (AMX and avx512_bf16: native bf16).
 
     python benchmarks/learner_overheads.py [--threads 1]
 
