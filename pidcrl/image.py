@@ -306,7 +306,6 @@ def brush_strokes(
     side = float(max(H, W))
     rows = torch.arange(H, device=device, dtype=torch.float32) + 0.5
     cols = torch.arange(W, device=device, dtype=torch.float32) + 0.5
-    pix = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), -1).reshape(-1, 2)  # [HW, 2] (row, col)
     size = torch.tensor([H, W], device=device, dtype=torch.float32)
 
     def draw(m: int) -> Tensor:
@@ -326,12 +325,23 @@ def brush_strokes(
         keep &= ((torch.minimum(a, b) - hw[..., None] < size) & (torch.maximum(a, b) + hw[..., None] > 0)).all(-1)
         which = keep.nonzero()[:, 0]  # the mask of each kept segment
         a, b, hw = a[keep], b[keep], hw[keep]  # [N, 2], [N, 2], [N]
-        ab = b - a
-        rel = pix[:, None] - a  # [HW, N, 2]
-        t = ((rel * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-9)).clamp(0, 1)
-        hit = (rel - t[..., None] * ab).square().sum(-1) <= hw.square()  # [HW, N]
-        count = torch.zeros(m, H * W, device=device).index_add_(0, which, hit.T.to(torch.float32))
-        return (count > 0).reshape(m, H, W)
+        # a pixel is inside a stroke's segment when it lies within hw of it: inside the segment's
+        # rectangle or one of its end discs; every term is a row part plus a column part
+        # ([N, H, 1] + [N, 1, W]), so no [pixels, segments, 2] intermediate is ever made
+        seg = b - a
+        length = seg.norm(dim=-1).clamp_min(1e-9)
+        along = seg / length[:, None]  # unit vector (row, col)
+        dr, dc = rows[None, :] - a[:, :1], cols[None, :] - a[:, 1:]  # [N, H], [N, W]
+        u = (dr * along[:, :1])[:, :, None] + (dc * along[:, 1:])[:, None, :]
+        v = (dr * along[:, 1:])[:, :, None] - (dc * along[:, :1])[:, None, :]
+        hw2 = hw.square()[:, None, None]
+        body = (u >= 0) & (u <= length[:, None, None]) & (v.square() <= hw2)
+        ends = [(dr.square()[:, :, None] + dc.square()[:, None, :]) <= hw2]
+        er, ec = rows[None, :] - b[:, :1], cols[None, :] - b[:, 1:]
+        ends.append((er.square()[:, :, None] + ec.square()[:, None, :]) <= hw2)
+        hit = body | ends[0] | ends[1]  # [N, H, W]
+        count = torch.zeros(m, H, W, device=device).index_add_(0, which, hit.to(torch.float32))
+        return count > 0
 
     out = draw(n)
     for _ in range(max_rounds):
