@@ -379,3 +379,17 @@ def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_pat
     far = episodes.clone()
     far["next_goal"] = torch.tensor([0.0, 8.0]).expand(4, 2).clone()
     assert evaluate_palette(palette, far, k=2)[0]["goal_in_mask"] == 0.0
+
+
+def test_shipped_checkpoints_load_with_their_masks_and_propose_goals():
+    from pathlib import Path
+
+    from pidcrl.curricula import shipped_checkpoint
+
+    u = load_palette(shipped_checkpoint(MAZES["PointUMaze"]), "PointUMaze")
+    assert u.config.mask == MaskConfig.preset("path")  # trained before the reference mask existed
+    n = load_palette(shipped_checkpoint(MAZES["PointNMaze"]), "PointNMaze")
+    assert n.config.mask == MaskConfig.preset("reference") and n.config.max_step == 82_000
+    episodes = load_trajectories(Path(__file__).parents[1] / "data" / "teacher" / "PointNMaze-outpace-seed0")[:400:100]
+    out = n.propose(n.heatmaps(episodes["positions"]), k=4, generator=torch.Generator().manual_seed(0))
+    assert out["goals"].shape == (4, 4, 2) and out["valid"].any(1).all()
