@@ -218,3 +218,41 @@ def test_shipped_teacher_dataset_loads():
     assert td.batch_size == (400,) and td["meta"]["maze"] == "PointUMaze"
     assert U.is_free(td["positions"].reshape(-1, 2).numpy(), margin=0.4 - 1e-4).all()
     torch.testing.assert_close(td["next_goal"][:-1], td["goal"][1:])
+
+
+@pytest.mark.parametrize("classifier", ["kernel", "meta_nml"])
+def test_outpace_state_dict_resumes_bit_for_bit(classifier):
+    """A resumed OUTPACE (state through a checkpoint file, into a fresh process-like instance)
+    proposes the goals of an uninterrupted one: the meta-NML classifier's parameters and
+    optimiser state carry over between refreshes, so they are part of the state."""
+    import io
+
+    cfg = OutpaceConfig(classifier=classifier, refresh_every=2, top_k=2, nml_hidden=(16, 16), nml_epochs=3)
+    g = torch.Generator().manual_seed(0)
+    batches = [_episodes(torch.stack([_corridor_path(float(e), 21) for e in torch.rand(2, generator=g) * 8]))
+               for _ in range(6)]
+    nets = AgentNetworks(None, None)
+
+    def fresh():
+        torch.manual_seed(0)  # as train() seeds torch before building the curriculum
+        return OUTPACE(U, cfg, seed=0)
+
+    reference = fresh()
+    expected = [reference.next_goals(b, nets) for b in batches]
+    interrupted = fresh()
+    for b in batches[:3]:
+        interrupted.next_goals(b, nets)
+    buf = io.BytesIO()
+    torch.save(interrupted.state_dict(), buf)
+    buf.seek(0)
+    resumed = fresh()
+    resumed.load_state_dict(torch.load(buf, weights_only=False))
+    for b, want in zip(batches[3:], expected[3:]):
+        assert torch.equal(resumed.next_goals(b, nets), want)
+    assert torch.equal(resumed.goal_set, reference.goal_set)
+    if classifier == "meta_nml":
+        for name, value in reference.classifier.params.items():
+            assert torch.equal(resumed.classifier.params[name], value), name
+        probe = torch.tensor([[4.0, 0.0], [8.0, 8.0]])  # and the next refresh (which also steps the optimiser)
+        p_ref = reference.classifier.fit(probe, probe).prob(probe)
+        assert torch.equal(resumed.classifier.fit(probe, probe).prob(probe), p_ref)

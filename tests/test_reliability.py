@@ -88,10 +88,16 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     assert load_trajectories(killed / "dataset").batch_size == (9,)
 
 
-def test_resume_extends_a_finished_run_like_one_long_run(tmp_path):
-    train(run_config("total_steps=600"), tmp_path / "short", progress=False)
-    train(run_config(), tmp_path / "short", resume=True, progress=False)
-    train(run_config(), tmp_path / "long", progress=False)
+# the meta-NML classifier's parameters and optimiser state carry over between OUTPACE refreshes
+CLASSIFIERS = {"kernel": [], "meta_nml": ["outpace.classifier=meta_nml", "outpace.nml_hidden=16,16", "outpace.nml_epochs=20"]}
+
+
+@pytest.mark.parametrize("classifier", sorted(CLASSIFIERS))
+def test_resume_extends_a_finished_run_like_one_long_run(tmp_path, classifier):
+    extra = CLASSIFIERS[classifier]
+    train(run_config("total_steps=600", *extra), tmp_path / "short", progress=False)
+    train(run_config(*extra), tmp_path / "short", resume=True, progress=False)
+    train(run_config(*extra), tmp_path / "long", progress=False)
     assert curves(tmp_path / "short") == curves(tmp_path / "long")
 
 

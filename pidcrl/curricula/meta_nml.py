@@ -11,6 +11,8 @@ vectorised with ``torch.func``.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 from torch.func import functional_call, grad, vmap
@@ -108,3 +110,17 @@ class MetaNMLClassifier:
         p0 = vmap(label_likelihood)(x, torch.zeros(len(x)))
         p1 = vmap(label_likelihood)(x, torch.ones(len(x)))
         return (p1 / (p0 + p1).clamp_min(1e-12)).detach()
+
+    # ---------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        """What carries over from one :meth:`fit` to the next: the meta-trained parameters and
+        the meta-optimiser's state (copies; the data is refitted at every call)."""
+        return {"params": {k: v.detach().clone() for k, v in self.params.items()},
+                "optim": copy.deepcopy(self.optim.state_dict())}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict` in place (the optimiser keeps following :attr:`params`)."""
+        with torch.no_grad():
+            for k, v in state["params"].items():
+                self.params[k].copy_(v)
+        self.optim.load_state_dict(copy.deepcopy(state["optim"]))

@@ -19,6 +19,7 @@ kernel-count ratio that tends to 0.5 away from all data) or
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 from dataclasses import dataclass
 
@@ -113,6 +114,13 @@ class KernelGoalClassifier:
         a = self.pseudo_count
         return (kp + a) / (kp + kn + 2 * a)
 
+    def state_dict(self) -> dict:
+        """Nothing carries over between fits (the counts are refitted at every refresh)."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
 
 class OUTPACE(Curriculum):
     """The OUTPACE curriculum (see the module docstring).
@@ -193,7 +201,8 @@ class OUTPACE(Curriculum):
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "pool": list(self.pool), "goal_set": self.goal_set,
-                "episodes_seen": self.episodes_seen, "episodes_at_refresh": self.episodes_at_refresh}
+                "episodes_seen": self.episodes_seen, "episodes_at_refresh": self.episodes_at_refresh,
+                "classifier": self.classifier.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
@@ -202,3 +211,8 @@ class OUTPACE(Curriculum):
         self.goal_set = state["goal_set"]
         self.episodes_seen = state["episodes_seen"]
         self.episodes_at_refresh = state["episodes_at_refresh"]
+        if "classifier" in state:
+            self.classifier.load_state_dict(state["classifier"])
+        elif self.config.classifier != "kernel":  # (the kernel classifier keeps nothing between refreshes)
+            warnings.warn("this OUTPACE checkpoint predates the saved classifier state: the meta-NML classifier "
+                          "restarts from its initialisation, so the resumed run is not bit for bit", stacklevel=2)
