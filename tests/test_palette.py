@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -100,6 +101,96 @@ def test_known_pixels_are_unchanged_after_sampling(sampler):
     m = mask.expand_as(known)
     assert torch.equal(out[~m], known[~m])
     assert not torch.equal(out[m], known[m])
+
+
+class RecordingModel:
+    """A deliberately imperfect noise predictor, ``eps_hat = 0.5 x_t + 0.1 t / T``, that records
+    the ``(x_t, t)`` of every call: with it every intermediate step shapes the output."""
+
+    def __init__(self, num_timesteps):
+        self.T, self.calls = num_timesteps, []
+
+    def __call__(self, cond, x_t, mask, t):
+        self.calls.append((x_t.clone().numpy(), t.numpy().copy()))
+        return 0.5 * x_t + 0.1 * t[:, None, None, None] / self.T
+
+
+def _numpy_schedule(cfg):
+    """Betas and abar of the linear schedule, in float64 numpy (independent of NoiseSchedule)."""
+    betas = np.linspace(cfg.beta_start, cfg.beta_end, cfg.num_timesteps, dtype=np.float64)
+    return betas, np.cumprod(1.0 - betas)
+
+
+def _sampler_inputs(seed):
+    g = torch.Generator().manual_seed(seed)
+    known = torch.rand((2, 3, 4, 4), generator=g, dtype=torch.float64) * 2 - 1
+    mask = torch.rand((2, 1, 4, 4), generator=g) < 0.6
+    return known, mask
+
+
+@pytest.mark.parametrize("clip_x0", [False, True])
+def test_ddim_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0):
+    """Closed form (DDIM, Song et al. 2021, eq. 12 with eta = 0): ``x0_hat = (x_t - sqrt(1 - abar_t)
+    eps) / sqrt(abar_t)``; with ``clip_x0`` pidcrl clips ``x0_hat`` to [-1, 1] and recomputes
+    ``eps = (x_t - sqrt(abar_t) x0_hat) / sqrt(1 - abar_t)``; then ``x_t' = sqrt(abar_t') x0_hat +
+    sqrt(1 - abar_t') eps`` (``abar_-1 = 1``) and the known pixels are pasted back. Timesteps:
+    diffusers' "trailing" spacing, ``round(arange(T, 0, -T / S)) - 1``."""
+    cfg = ScheduleConfig(num_timesteps=50, beta_start=1e-3, beta_end=0.2)
+    steps, T = 7, cfg.num_timesteps
+    known, mask = _sampler_inputs(0)
+    model = RecordingModel(T)
+    out = ddim_sample(model, NoiseSchedule(cfg), known, mask, steps=steps, generator=torch.Generator().manual_seed(5),
+                      clip_x0=clip_x0)
+
+    _, abar = _numpy_schedule(cfg)
+    ts = (np.round(np.arange(T, 0, -T / steps)).astype(np.int64) - 1).tolist()
+    m, k = mask.expand_as(known).numpy(), known.numpy()
+    x = np.where(m, torch.randn(known.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64).numpy(), k)
+    assert [int(t[0]) for _, t in model.calls] == ts == [49, 42, 35, 28, 20, 13, 6]
+    for i, t in enumerate(ts):
+        np.testing.assert_allclose(model.calls[i][0], x, atol=1e-10, rtol=0, err_msg=f"x_t fed at step {i} (t={t})")
+        eps = 0.5 * x + 0.1 * t / T
+        x0 = (x - np.sqrt(1 - abar[t]) * eps) / np.sqrt(abar[t])
+        if clip_x0:
+            x0 = np.clip(x0, -1, 1)
+            eps = (x - np.sqrt(abar[t]) * x0) / np.sqrt(1 - abar[t])
+        a_prev = abar[ts[i + 1]] if i + 1 < len(ts) else 1.0
+        x = np.where(m, np.sqrt(a_prev) * x0 + np.sqrt(1 - a_prev) * eps, k)
+    np.testing.assert_allclose(out.numpy(), x, atol=1e-10, rtol=0)
+    assert len(model.calls) == steps
+
+
+@pytest.mark.parametrize("clip_x0", [False, True])
+def test_ddpm_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0):
+    """Closed form (DDPM, Ho et al. 2020, eqs. 6-7): the posterior ``q(x_{t-1} | x_t, x0_hat)`` has
+    mean ``beta_t sqrt(abar_{t-1}) / (1 - abar_t) x0_hat + (1 - abar_{t-1}) sqrt(alpha_t) / (1 -
+    abar_t) x_t`` and variance ``beta_t (1 - abar_{t-1}) / (1 - abar_t)`` (no noise at t = 0);
+    ``x0_hat`` as in DDIM (clipped to [-1, 1] with ``clip_x0``); known pixels pasted back after
+    every step. The generator gives the initial noise, then one draw per step t = T-1 .. 1."""
+    cfg = ScheduleConfig(num_timesteps=12, beta_start=1e-2, beta_end=0.3)
+    T = cfg.num_timesteps
+    known, mask = _sampler_inputs(1)
+    model = RecordingModel(T)
+    out = ddpm_sample(model, NoiseSchedule(cfg), known, mask, generator=torch.Generator().manual_seed(7),
+                      clip_x0=clip_x0)
+
+    betas, abar = _numpy_schedule(cfg)
+    g = torch.Generator().manual_seed(7)
+    draw = lambda: torch.randn(known.shape, generator=g, dtype=torch.float64).numpy()  # noqa: E731
+    m, k = mask.expand_as(known).numpy(), known.numpy()
+    x = np.where(m, draw(), k)
+    assert [int(t[0]) for _, t in model.calls] == list(range(T - 1, -1, -1))
+    for i, t in enumerate(range(T - 1, -1, -1)):
+        np.testing.assert_allclose(model.calls[i][0], x, atol=1e-10, rtol=0, err_msg=f"x_t fed at t={t}")
+        eps = 0.5 * x + 0.1 * t / T
+        x0 = (x - np.sqrt(1 - abar[t]) * eps) / np.sqrt(abar[t])
+        if clip_x0:
+            x0 = np.clip(x0, -1, 1)
+        a_prev = abar[t - 1] if t > 0 else 1.0
+        mean = betas[t] * np.sqrt(a_prev) / (1 - abar[t]) * x0 + (1 - a_prev) * np.sqrt(1 - betas[t]) / (1 - abar[t]) * x
+        x = mean + np.sqrt(betas[t] * (1 - a_prev) / (1 - abar[t])) * draw() if t > 0 else mean
+        x = np.where(m, x, k)
+    np.testing.assert_allclose(out.numpy(), x, atol=1e-10, rtol=0)
 
 
 def test_ddim_matches_diffusers_scheduler():
