@@ -19,10 +19,13 @@ PAPER = dict(hidden=(512, 512, 512), batch_size=512)
 # bf16 against fp32, same seed and batch: the losses and entropy (measured within 4e-4
 # relative over 6 updates at both sizes) ...
 BF16_LOSS_RTOL = 5e-3
-# ... and the parameters: Adam's first steps move each weight by at most ~lr, so after k steps
-# the two runs differ by at most ~2 k lr, where bf16 flips the sign of a small gradient
-# (measured: 2.0 lr after one update, 6.3 lr after six).
-BF16_PARAM_ATOL_PER_STEP = 2.2
+# ... and the parameter updates, tensor by tensor: |u_bf16 - u_fp32| / |u_fp32| (L2 norms, u = the
+# parameters minus their initial values). An absolute bound is no test: Adam's first steps move
+# every weight by about lr whatever the data. Measured over 4 updates: at most 0.13 (default
+# size) and 0.15 (paper size), at the first update, where bf16 flips the sign of some small
+# gradients; with other batches of the same buffer and flipped actions, 0.95 for the twin Q's
+# first layer (and up to 0.28 elsewhere).
+BF16_UPDATE_RTOL = 0.25
 
 
 def _agent(**cfg):
@@ -88,7 +91,8 @@ def test_bf16_stays_close_to_fp32(size):
     env, fp32 = _agent(**size)
     _, bf16 = _agent(**size, bf16=True)
     assert bf16.fast.bf16 and not fp32.fast.bf16
-    lr = fp32.config.lr
+    _assert_params_close(fp32, bf16, atol=0.0, rtol=0.0)  # same initialisation
+    start = {key: p.detach().clone() for key, p in _params(fp32).items()}
     for step, batch in enumerate(_batches(env, fp32, 4, size["batch_size"])):
         torch.manual_seed(100 + step)
         expected = fp32.update(batch.clone())
@@ -97,8 +101,12 @@ def test_bf16_stays_close_to_fp32(size):
         for key in expected:
             torch.testing.assert_close(got[key], expected[key], atol=1e-3, rtol=BF16_LOSS_RTOL,
                                        msg=lambda m: f"step {step} {key}: {m}")
-        _assert_params_close(fp32, bf16, atol=BF16_PARAM_ATOL_PER_STEP * lr * (step + 1), rtol=0.0)
-        assert all(p.dtype == torch.float32 for p in _params(bf16).values())  # fp32 masters
+        ref, low = _params(fp32), _params(bf16)
+        for key, p0 in start.items():
+            u_ref, u_low = ref[key] - p0, low[key] - p0
+            rel = (u_low - u_ref).norm() / u_ref.norm().clamp_min(1e-30)
+            assert rel <= BF16_UPDATE_RTOL or (u_low - u_ref).norm() == 0, f"step {step} {key}: {rel:.3f}"
+        assert all(p.dtype == torch.float32 for p in low.values())  # fp32 masters
 
 
 def test_fast_update_follows_checkpoint_loads():
