@@ -31,10 +31,13 @@ def candidates(goals, valid, fallback=(9.0, 9.0)):
 
 
 class FakeAIM:
-    """Potential f(s, g) = -|g - s| (high near s): AIM's temporal distance from s is |g - s|."""
+    """An asymmetric potential: AIM's temporal distance from s to g is ``-f(s, g) = (|g - s| + g_x - s_x) / 2``
+    (a one-way conveyor: going right takes time, going left none), so that swapping s and g
+    changes every score below. From s0 = (0, 0) to the candidates (x, 0), x >= 0: ``-f = x``."""
 
     def potential(self, achieved_goal, desired_goal):
-        return -(desired_goal - achieved_goal).norm(dim=-1, keepdim=True)
+        d = desired_goal - achieved_goal
+        return -(d.norm(dim=-1, keepdim=True) + d[..., :1]) / 2
 
 
 class QNet(nn.Module):
@@ -93,7 +96,13 @@ def test_aim_prefers_the_goal_aim_ranks_farthest_from_the_start():
     sel = AIMSelection(FakeAIM(), temperature=0.5, seed=0)
     td = sel(candidates(GOALS, [[True] * 4]))
     probs = td["selection_probs"][0]
-    assert probs.argmax() == 2 and (probs.diff()[:1] > 0).all()  # 8 > 5 > 3 > 1 away from s0 = (0, 0)
+    # softmax(-f(s0, g) / T) with -f = 1, 3, 8, 5 from s0 = (0, 0): every pair in order, and the values
+    assert probs.argsort().tolist() == [0, 1, 3, 2]
+    torch.testing.assert_close(probs, torch.softmax(torch.tensor([1.0, 3.0, 8.0, 5.0]) / 0.5, 0))
+    # from another start the distances are measured from there: -f((4, 0), g) = max(g_x - 4, 0)
+    td = candidates(GOALS, [[True] * 4])
+    td["start"] = torch.tensor([[4.0, 0.0]])
+    torch.testing.assert_close(sel(td)["selection_probs"][0], torch.softmax(torch.tensor([0.0, 0.0, 4.0, 1.0]) / 0.5, 0))
     picks = torch.stack([sel(candidates(GOALS, [[True] * 4]))["curriculum_goal"][0, 0] for _ in range(200)])
     assert (picks == 8.0).float().mean() > 0.9
     assert AIMSelection(FakeAIM(), temperature=0)(candidates(GOALS, [[True] * 4]))["curriculum_goal"][0, 0] == 8.0
@@ -111,12 +120,16 @@ def test_q_prefers_the_higher_valued_candidate_and_averages_twins_over_the_traje
 def test_aim_q_weights():
     sac, aim = FakeSAC(), FakeAIM()
     td = candidates(GOALS, [[True] * 4])
-    # q_weight * (g_x + 2) - aim_weight * (-|g|) = 10 (g_x + 2) + g_x: largest for the largest g_x
+    # q_weight * (g_x + 2) - aim_weight * f(s0, g) = 10 (g_x + 2) + g_x: largest for the largest g_x
     out = AIMQSelection(sac, aim, temperature=0.0, seed=0)(td.clone())
     assert out["curriculum_goal"][0, 0] == 8.0
     # a negative Q weight flips the preference to the lowest-valued candidate
     out = AIMQSelection(sac, aim, q_weight=-10.0, aim_weight=0.0, temperature=0.0)(td.clone())
     assert out["curriculum_goal"][0, 0] == 1.0
+    # the probabilities: softmax((w_q Q(g) - w_aim f(s0, g)) / T), Q = g_x + 2, -f(s0, g) = g_x
+    out = AIMQSelection(sac, aim, q_weight=0.5, aim_weight=-2.0, temperature=2.0)(td.clone())
+    x = torch.tensor([1.0, 3.0, 8.0, 5.0])
+    torch.testing.assert_close(out["selection_probs"][0], torch.softmax((0.5 * (x + 2) - 2.0 * x) / 2.0, 0))
 
 
 def test_a_new_selector_is_one_class():
