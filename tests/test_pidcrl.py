@@ -54,11 +54,16 @@ def test_inpainting_on_replay_buffer_writes_k_candidates_and_images(checkpoint):
     rb.extend(make_env(U, num_envs=3, seed=0).rollout(20))
     rb.append_transform(TrajectoryHeatmap(inpaint.geometry, in_key=("next", "achieved_goal")))
     rb.append_transform(inpaint)
+    drawn_from = inpaint.generator.get_state()
     s = rb.sample()
     H, W = inpaint.geometry.shape
     assert s["candidate_goals"].shape == (2, 4, 2) and s["inpainted"].shape == (2, 4, 3, H, W)
-    # known (unmasked) pixels of the heatmap come out unchanged
-    assert ((s["inpainted"] - s["heatmap"][:, None]).abs().amax(2) == 0).float().mean() > 0.5
+    # every known (unmasked) pixel of the heatmap comes out unchanged, in each candidate's own mask
+    masks = inpaint.palette.masks(s["heatmap"], k=4, generator=torch.Generator().set_state(drawn_from))
+    m = masks.expand_as(s["inpainted"])
+    known = s["heatmap"][:, None].expand_as(s["inpainted"])
+    assert (~m).any() and torch.equal(s["inpainted"][~m], known[~m])
+    assert not torch.equal(s["inpainted"][m], known[m])  # and the masked ones are drawn anew
 
 
 def test_inpainting_refuses_mismatched_maze_and_geometry(checkpoint, tmp_path):
@@ -98,8 +103,30 @@ def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
     assert U.in_bounds(goals.double().numpy()).all()
     td = cur.propose(episodes, nets)
     assert td["candidate_goals"].shape == (2, 4, 2) and td["curriculum_goal"].shape == (2, 2)
-    # an invalid-only batch falls back to the episodes' own curriculum goal, and it is counted
-    assert cur.calls == 1 and cur.stats()["fallbacks"] == cur.fallbacks
+    assert cur.calls == 1
+
+
+@pytest.mark.parametrize("selector", ["average", "aim_q"])
+def test_pidcrl_without_a_valid_candidate_keeps_the_episodes_curriculum_goal(checkpoint, selector, monkeypatch):
+    """No valid candidate: the next goal is the finished episode's curriculum goal (its first
+    step's, not a random-walk goal it got after success), and each such episode is counted."""
+    env, agent, nets = agent_networks()
+    cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=3, selector=selector), seed=0)
+    propose = cur.inpainting.palette.propose
+
+    def nothing_valid(*args, **kwargs):
+        out = propose(*args, **kwargs)
+        out["valid"] = torch.zeros_like(out["valid"])
+        return out
+
+    monkeypatch.setattr(cur.inpainting.palette, "propose", nothing_valid)
+    episodes = env.rollout(10, agent.actor)
+    first, walk = torch.tensor([[1.0, 2.0], [6.0, 0.5]]), torch.tensor([[7.0, 7.0], [3.0, 9.0]])
+    goals = torch.cat([first[:, None].expand(2, 4, 2), walk[:, None].expand(2, 6, 2)], 1)  # changes at step 4
+    episodes["desired_goal"], episodes["next", "desired_goal"] = goals.clone(), goals.clone()
+    assert torch.equal(cur.next_goals(episodes, nets), first)
+    assert cur.fallbacks == 2 and cur.stats()["fallbacks"] == 2 and cur.valid == 0
+    assert torch.equal(cur.next_goals(episodes, nets), first) and cur.stats()["fallbacks"] == 4
 
 
 def test_pidcrl_every_n_keeps_goals_between_calls(checkpoint):
