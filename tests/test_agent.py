@@ -9,8 +9,9 @@ from pidcrl.objectives import AIMLoss, make_aim_potential
 from pidcrl.train import STORED_KEYS, sample_batches
 
 
-def _episode(n, goal=(9.0, 9.0)):
-    ag = torch.stack([torch.arange(n + 1, dtype=torch.float32), torch.zeros(n + 1)], -1)
+def _episode(n, goal=(9.0, 9.0), y=0.0):
+    """An episode along x = 0, 1, .., n at height ``y`` (which tells episodes apart), aiming at ``goal``."""
+    ag = torch.stack([torch.arange(n + 1, dtype=torch.float32), torch.full((n + 1,), float(y))], -1)
     done = torch.zeros(n, 1, dtype=torch.bool)
     done[-1] = True
     return TensorDict({
@@ -39,13 +40,39 @@ def test_her_relabels_with_future_achieved_goals():
     torch.testing.assert_close(batch["next", "reward"], expected)
 
 
-def test_her_buffer_keeps_sampling_after_wrapping_around():
+def test_her_buffer_relabels_within_the_episode_after_wrapping_around():
+    """Once the storage wraps (what ``_HERReplayBuffer`` is for), overwritten and split episodes
+    still relabel with future achieved goals of their own episode."""
     spec = get_maze("PointUMaze")
     rb = make_her_replay_buffer(spec, SACConfig(her_ratio=1.0, buffer_size=25))
-    for k in range(5):
-        rb.extend(_episode(10))
-        batch = rb.sample(16)
-        assert len(rb) == min(10 * (k + 1), 25) and batch["desired_goal"].shape == (16, 2)
+    torch.manual_seed(0)
+    for k in range(6):
+        rb.extend(_episode(10, y=k))
+        batch = rb.sample(200)
+        assert len(rb) == min(10 * (k + 1), 25) and batch["desired_goal"].shape == (200, 2)
+        own = batch["achieved_goal"]
+        assert (batch["desired_goal"][:, 1] == own[:, 1]).all(), f"after episode {k}: a goal from another episode"
+        assert ((batch["desired_goal"][:, 0] >= own[:, 0] + 1) & (batch["desired_goal"][:, 0] <= 10)).all()
+        torch.testing.assert_close(batch["next", "reward"],
+                                   (batch["desired_goal"] == batch["next", "achieved_goal"]).all(-1, keepdim=True).float())
+
+
+def test_mark_success_terminal_sets_exact_flags_at_the_success_radius():
+    from pidcrl.train import mark_success_terminal
+
+    # next positions just inside, just outside, exactly at kappa = 0.5 from the goal (0, 0), and far;
+    # the step before lies on the other side of the radius, and the stale env flags are the opposite
+    nxt = torch.tensor([[0.499, 0.0], [0.501, 0.0], [0.0, 0.5], [3.0, 4.0]])
+    batch = TensorDict({"achieved_goal": torch.tensor([[3.0, 0.0], [0.0, 0.0], [0.0, 3.0], [0.0, 0.0]]),
+                        "desired_goal": torch.zeros(4, 2),
+                        "next": {"achieved_goal": nxt, "desired_goal": torch.zeros(4, 2),
+                                 "terminated": torch.tensor([[False], [True], [False], [True]]),
+                                 "truncated": torch.tensor([[False], [False], [False], [True]]),
+                                 "done": torch.tensor([[False], [True], [False], [True]])}}, [4])
+    mark_success_terminal(batch, get_maze("PointUMaze").distance_threshold)
+    assert batch["next", "terminated"].flatten().tolist() == [True, False, True, False]
+    assert batch["next", "done"].flatten().tolist() == [True, False, True, True]  # success or truncated
+    assert batch["next", "truncated"].flatten().tolist() == [False, False, False, True]  # kept
 
 
 def test_sample_batches_keep_her_ratio_per_batch():
