@@ -1,7 +1,5 @@
 import csv
 
-import numpy as np
-
 from pidcrl.cli import main
 from pidcrl.mazes import get_maze
 from pidcrl.report import find_runs, plot_curriculum_goals, steps_to_success, write_report
@@ -27,16 +25,20 @@ def test_steps_to_success(tmp_path):
 def test_report_table_and_figure(tmp_path):
     for seed, curve in enumerate([[0, 1, 1], [0, 0, 1], [0, 0.5, 1]]):
         _eval_csv(tmp_path / "m1" / f"seed{seed}" / "eval.csv", curve)
-    for seed, curve in enumerate([[0, 0, 1], [0, 0, 0]]):
+    for seed, curve in enumerate([[0, 0, 1], [0, 0.5, 0]]):  # the last seed ends below its best
         _eval_csv(tmp_path / "m2" / f"seed{seed}" / "eval.csv", curve)
+    (tmp_path / "m1" / "seed0" / "summary.json").write_text('{"wall_time_s": 40.0, "curriculum_time_s": 10.0}')
     assert len(find_runs(tmp_path / "m1")) == 3 and find_runs(tmp_path / "m1" / "seed0") == [tmp_path / "m1" / "seed0" / "eval.csv"]
     assert main(["report", f"A={tmp_path / 'm1'}", f"B={tmp_path / 'm2'}", "--out", str(tmp_path / "rep")]) == 0
-    md = (tmp_path / "rep" / "report.md").read_text()
-    assert f"| A | 3 | {np.mean([2000, 3000, 3000]):,.0f} +- {np.std([2000, 3000, 3000]):,.0f} | 2,000, 3,000, 3,000 |" in md
-    assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - |" in md
+    md = (tmp_path / "rep" / "report.md").read_text().splitlines()
+    # every column, written out: steps to 1.0 as mean +- population std (2,667 +- 471 of 2,000, 3,000,
+    # 3,000), the per-seed steps, the mean final success, the last wall time, the curriculum's share
+    assert "| A | 3 | 2,667 +- 471 | 2,000, 3,000, 3,000 | 1.00 | 30 | 25.0 % |" in md
+    assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - | 0.50 | 30 | - |" in md
     # several folders pooled under one label
     assert main(["report", f"AB={tmp_path / 'm1'},{tmp_path / 'm2'}", "--out", str(tmp_path / "pooled")]) == 0
-    assert "| AB | 5 | - (4 of 5 seeds reach it) | 2,000, 3,000, 3,000, 3,000, - |" in (tmp_path / "pooled" / "report.md").read_text()
+    assert "| AB | 5 | - (4 of 5 seeds reach it) | 2,000, 3,000, 3,000, 3,000, - | 0.80 | 30 | 25.0 % |" \
+        in (tmp_path / "pooled" / "report.md").read_text().splitlines()
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "rep" / "final_distance.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -66,7 +68,7 @@ def test_report_draws_the_reference_curves_beside_the_runs(tmp_path):
     assert len(find_runs(str(ref / "nmaze__mean__*.csv"))) == 2
     assert main(["report", f"ours={tmp_path / 'ours'}", "--reference", f"ref={ref / 'nmaze__mean__*.csv'}",
                  "--out", str(tmp_path / "rep")]) == 0
-    md = (tmp_path / "rep" / "report.md").read_text()
-    assert "| ours | 1 | 2,000 +- 0 | 2,000 |" in md
-    assert f"| ref | 2 | {np.mean([3000, 2000]):,.0f} +- {np.std([3000, 2000]):,.0f} | 3,000, 2,000 |" in md
+    md = (tmp_path / "rep" / "report.md").read_text().splitlines()
+    assert "| ours | 1 | 2,000 +- 0 | 2,000 | 1.00 | 30 | - |" in md
+    assert "| ref | 2 | 2,500 +- 500 | 3,000, 2,000 | 1.00 | - | - |" in md  # the reference's files have no wall time
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
