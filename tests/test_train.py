@@ -12,6 +12,10 @@ from pidcrl.cli import main
 from pidcrl.recipe import run_recipe
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.dataset import load_trajectories
+from pidcrl.agent import make_sac_agent
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.evaluation import evaluate
+from pidcrl.mazes import get_maze
 from pidcrl.train import EVAL_COLUMNS, train
 
 TINY = ["total_steps=400", "eval_every=200", "eval_episodes=2", "agent.init_random_frames=200",
@@ -33,7 +37,18 @@ def test_tiny_training_run_writes_a_run_directory(tmp_path):
     rows = _rows(eval_csv)
     assert [r["step"] for r in rows] == ["200", "400"]
     assert list(rows[0]) == EVAL_COLUMNS
-    assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
+    # each row is the evaluation of the policy of its step (the checkpoints at 200 and 400), on an
+    # eval env built and advanced as the run's, and the training episode's success at that step
+    spec, cfg = get_maze("PointUMaze"), tiny_config()
+    eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
+    reached = {r["step"]: float(r["reached"]) for r in _rows(tmp_path / "run" / "curriculum.csv")}
+    for row, name in zip(rows, ("checkpoint.prev.pt", "checkpoint.pt")):
+        agent = make_sac_agent(make_env(spec), spec, cfg.agent)
+        agent.loss.load_state_dict(load_checkpoint(tmp_path / "run" / name)["sac_loss"])
+        expected = evaluate(eval_env, agent.policy, max_steps=spec.horizon)
+        for key, value in expected.items():
+            assert float(row[key]) == pytest.approx(value, rel=1e-6, abs=1e-6), (row["step"], key)
+        assert float(row["train_success"]) == reached[row["step"]]
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["agent"]["hidden"] == [32, 32]
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
