@@ -1,9 +1,11 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from pidcrl.cli import main
 from pidcrl.dataset import TrajectoryRecorder, load_trajectories
 from pidcrl.image import MarkerStatus, draw_goal, draw_heatmap, make_masks, non_white
 from pidcrl.mazes import MAZES
@@ -470,3 +472,59 @@ def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_pat
     far = episodes.clone()
     far["next_goal"] = torch.tensor([0.0, 8.0]).expand(4, 2).clone()
     assert evaluate_palette(palette, far, k=2)[0]["goal_in_mask"] == 0.0
+
+
+# ------------------------------------------------------------------------ the shipped model
+ROOT = Path(__file__).parents[1]
+TEACHER = ROOT / "data" / "teacher" / "PointUMaze-outpace-seed0"
+
+
+@pytest.fixture
+def one_thread():
+    """Batch-1 sampling of a small UNet: one thread is as fast, and much faster on a busy CPU."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_shipped_checkpoint_inpaints_valid_candidates(one_thread):
+    """The model `make demo` uses, with its own sampler (DDIM, 4 steps), on 6 of its 40 held-out
+    episodes: documented 92 % valid on all 40; measured 92 % on these 6 (92-96 % over seeds, fp32
+    and bf16 alike), 75 % when the model is told a quarter of each timestep, 25 % when told t = 0."""
+    from pidcrl.curricula.pidcrl import shipped_checkpoint
+    from pidcrl.palette.evaluate import evaluate_palette, held_out_episodes
+
+    palette = load_palette(shipped_checkpoint(U), U)
+    assert (palette.config.sampling.sampler, palette.config.sampling.steps) == ("ddim", 4)
+    held = held_out_episodes(palette, TEACHER)
+    assert len(held) == 40
+    metrics, per_episode = evaluate_palette(palette, held[::7][:6], k=8, seed=0)
+    assert metrics["valid_fraction"] >= 0.8, metrics
+    assert metrics["episodes_with_valid"] == 1.0
+    assert U.is_free(per_episode["goals"][per_episode["valid"]]).all()
+
+
+def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
+    """``pidcrl palette eval``, the source of the README's validity figures."""
+    from pidcrl.curricula.pidcrl import shipped_checkpoint
+    from pidcrl.palette.evaluate import evaluate_palette, held_out_episodes
+
+    checkpoint = shipped_checkpoint(U)
+    assert main(["palette", "eval", "--checkpoint", str(checkpoint), "--data", str(TEACHER), "--out",
+                 str(tmp_path / "eval"), "--episodes", "2", "--k", "2"]) == 0
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    statuses = {f"status_{s.name.lower()}" for s in MarkerStatus}
+    assert set(metrics) == {"episodes", "k", "valid_fraction", "episodes_with_valid", "distance_mean", "distance_min",
+                            "diversity", "goal_in_mask", "valid_off_path", "valid_new_cell", "latency_ms",
+                            "sampler", "steps"} | statuses
+    assert (metrics["episodes"], metrics["k"], metrics["sampler"], metrics["steps"]) == (2.0, 2.0, "ddim", 4)
+    assert sum(metrics[s] for s in statuses) == pytest.approx(1.0)
+    # the figures are evaluate_palette's on the first two held-out episodes (wall time aside)
+    palette = load_palette(checkpoint)
+    expected, _ = evaluate_palette(palette, held_out_episodes(palette, TEACHER)[:2], k=2, seed=0)
+    for key, value in expected.items():
+        if key != "latency_ms":
+            assert metrics[key] == pytest.approx(value, nan_ok=True), key
+    assert (tmp_path / "eval" / "grid.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| valid_fraction |" in (tmp_path / "eval" / "metrics.md").read_text()
