@@ -155,6 +155,40 @@ class MazeSpec:
             free &= np.all(dist >= margin, axis=-1)
         return free
 
+    def free_boxes(self, *, margin: float = 0.0) -> np.ndarray:
+        """Free space, walls inflated by ``margin`` with square corners (as the agent's disc
+        collides with them: :meth:`wall_segments`), as axis-aligned boxes ``[F, 4]`` of
+        ``(x_low, x_high, y_low, y_high)`` whose union it is. Off the grid counts as wall.
+
+        The box edges are the cell edges and those edges moved by ``+-margin``; every box of that
+        grid whose centre is at least ``cell_size / 2 + margin`` (max-norm) from every wall
+        cell's centre is free."""
+        xmin, xmax, ymin, ymax = self.extent
+        rows, cols = self.shape
+        edges = []
+        for lo, hi, n in ((xmin, xmax, cols), (ymin, ymax, rows)):
+            e = lo + self.cell_size * np.arange(n + 1)
+            edges.append(np.unique(np.clip(np.concatenate([e - margin, e, e + margin]), lo + margin, hi - margin)))
+        xs, ys = edges
+        cx, cy = np.meshgrid((xs[:-1] + xs[1:]) / 2, (ys[:-1] + ys[1:]) / 2, indexing="ij")
+        centres = np.stack([cx, cy], -1).reshape(-1, 2)
+        walls = self.cell_center(*np.nonzero(self._walls))  # [W, 2]
+        gap = np.abs(centres[:, None] - walls[None]).max(-1)  # [N, W]
+        free = np.all(gap > self.cell_size / 2 + margin, axis=-1)
+        ix, iy = np.meshgrid(np.arange(len(xs) - 1), np.arange(len(ys) - 1), indexing="ij")
+        ix, iy = ix.reshape(-1)[free], iy.reshape(-1)[free]
+        return np.stack([xs[ix], xs[ix + 1], ys[iy], ys[iy + 1]], -1)
+
+    def nearest_free(self, points: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
+        """The nearest points ``[..., 2]`` to ``points`` that are free with walls inflated by
+        ``margin`` (:meth:`free_boxes`; ``margin=agent_radius``: where the agent's centre can
+        be). Points already there come back unchanged."""
+        p = np.asarray(points, dtype=np.float64)
+        boxes = self.free_boxes(margin=margin)
+        q = np.clip(p[..., None, :], boxes[:, [0, 2]], boxes[:, [1, 3]])  # [..., F, 2]: into every box
+        best = np.linalg.norm(q - p[..., None, :], axis=-1).argmin(-1)
+        return np.take_along_axis(q, best[..., None, None], axis=-2)[..., 0, :]
+
     def wall_segments(self, *, inflate: float | None = None) -> np.ndarray:
         """Collision segments ``[S, 2, 2]``: wall faces that border a free cell.
 

@@ -162,3 +162,22 @@ def test_selector_in_compose_and_on_replay_buffer():
     rb.extend(td)
     sample = rb.sample(4)
     torch.testing.assert_close(sample["curriculum_goal"], torch.tensor([[4.5, 0.0]] * 4))
+
+
+def test_average_moved_out_of_a_wall_with_project_to_free():
+    from pidcrl.mazes import get_maze
+
+    u = get_maze("PointUMaze")
+    # one valid candidate in each corridor of the U: their mean lies in the wall between them
+    across = candidates([[[2.0, 0.5], [2.0, 6.5], [9.0, 9.0]]], [[True, True, False]])
+    plain = AverageSelection(seed=0)(across.clone())["curriculum_goal"]
+    torch.testing.assert_close(plain, torch.tensor([[2.0, 3.5]]))
+    assert not u.is_free(plain.numpy()).any()
+    moved = AverageSelection(spec=u, project_to_free=True, seed=0)(across.clone())["curriculum_goal"]
+    torch.testing.assert_close(moved, torch.tensor([[2.0, 1.6]]))  # the nearest point 0.4 (the agent's radius) off it
+    # a mean in free space is left as it is, even nearer a wall than the agent's centre can get
+    along = candidates([[[1.0, 1.7], [3.0, 1.9]]], [[True, True]])
+    torch.testing.assert_close(AverageSelection(spec=u, project_to_free=True)(along)["curriculum_goal"],
+                               torch.tensor([[2.0, 1.8]]))
+    with pytest.raises(ValueError, match="needs the maze"):
+        AverageSelection(project_to_free=True)

@@ -66,3 +66,34 @@ def test_spec_rejects_start_in_wall():
     with pytest.raises(ValueError, match="start .* is not in free space"):
         MazeSpec(name="bad", maze_map=parse_rows("111 / 101 / 111"), cell_size=4.0, offset=(4.0, 4.0),
                  goal_low=(-2, -2), goal_high=(2, 2), start=(0, 0), goal=(0, 0), horizon=10)
+
+
+def test_nearest_free_point_on_the_u_wall():
+    u = MAZES["PointUMaze"]
+    # the U's inner wall covers x in [-2, 6], y in [2, 6]; with the agent's radius as margin the
+    # corridors' free space ends 0.4 from it
+    np.testing.assert_allclose(u.nearest_free(np.array([[2.0, 3.0], [2.0, 5.0], [5.0, 4.0]]), margin=0.4),
+                               [[2.0, 1.6], [2.0, 6.4], [6.4, 4.0]])
+    assert u.nearest_free(np.array([2.0, 4.0]), margin=0.4).tolist() in ([2.0, 1.6], [2.0, 6.4])  # a tie
+    free = np.array([[0.0, 0.0], [8.0, 4.0], [1.5, 8.5]])
+    np.testing.assert_array_equal(u.nearest_free(free, margin=0.4), free)  # free points stay
+    np.testing.assert_allclose(u.nearest_free(np.array([[12.0, -5.0]]), margin=0.4), [[9.6, -1.6]])  # off the grid
+    np.testing.assert_allclose(u.nearest_free(np.array([[6.1, 6.1]]), margin=0.4), [[6.1, 6.4]])  # the wall's corner
+
+
+@pytest.mark.parametrize("name", ["PointUMaze", "PointNMaze"])
+def test_nearest_free_is_the_closest_point_of_free_space(name):
+    """Against a brute-force search over a 0.05 grid of the points at least 0.4 (max-norm) from
+    every wall cell and inside the map."""
+    spec, margin, step = MAZES[name], 0.4, 0.05
+    xmin, xmax, ymin, ymax = spec.extent
+    gx, gy = np.meshgrid(np.arange(xmin + margin, xmax - margin + 1e-9, step), np.arange(ymin + margin, ymax - margin + 1e-9, step))
+    grid = np.stack([gx.ravel(), gy.ravel()], -1)
+    walls = spec.cell_center(*np.nonzero(spec.walls))
+    grid = grid[np.all(np.abs(grid[:, None] - walls).max(-1) >= spec.cell_size / 2 + margin - 1e-9, -1)]
+    points = np.random.default_rng(0).uniform([xmin, ymin], [xmax, ymax], (100, 2))
+    got = spec.nearest_free(points, margin=margin)
+    assert spec.is_free(got, margin=margin - 1e-9).all()
+    d_got = np.linalg.norm(got - points, axis=-1)
+    d_grid = np.linalg.norm(points[:, None] - grid, axis=-1).min(-1)
+    assert (d_got <= d_grid + 1e-9).all() and (d_got >= d_grid - step).all()

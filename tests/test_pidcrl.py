@@ -129,6 +129,25 @@ def test_pidcrl_without_a_valid_candidate_keeps_the_episodes_curriculum_goal(che
     assert torch.equal(cur.next_goals(episodes, nets), first) and cur.stats()["fallbacks"] == 4
 
 
+@pytest.mark.parametrize("project", [False, True])
+def test_pidcrl_project_to_free_moves_an_average_out_of_the_wall(checkpoint, project, monkeypatch):
+    env, agent, nets = agent_networks()
+    cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average", project_to_free=project), seed=0)
+    propose = cur.inpainting.palette.propose
+
+    def one_in_each_corridor(*args, **kwargs):  # their mean (2, 3.5) is inside the U's wall
+        out = propose(*args, **kwargs)
+        out["goals"] = torch.tensor([[2.0, 0.5], [2.0, 6.5]]).expand_as(out["goals"]).clone()
+        out["valid"] = torch.ones_like(out["valid"])
+        return out
+
+    monkeypatch.setattr(cur.inpainting.palette, "propose", one_in_each_corridor)
+    goals = cur.next_goals(env.rollout(5, agent.actor), nets)
+    torch.testing.assert_close(goals, torch.tensor([[2.0, 1.6 if project else 3.5]] * 2))
+    with pytest.raises(ConfigError, match="average selector only"):
+        PIDCRLConfig(selector="aim", project_to_free=True).validate()
+
+
 def test_pidcrl_every_n_keeps_goals_between_calls(checkpoint):
     env, agent, nets = agent_networks()
     cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average", every=3), seed=0)

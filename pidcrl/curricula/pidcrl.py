@@ -46,6 +46,10 @@ class PIDCRLConfig:
         aim_weight: weight of the AIM potential in ``aim_q``.
         sampler: ``"ddim"`` or ``"ddpm"``; empty: the checkpoint's.
         steps: DDIM steps; 0: the checkpoint's.
+        project_to_free: ``average`` selector only: a mean of valid candidates that falls inside
+            a wall (candidates on either side of it) moves to the nearest point the agent can
+            reach (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Off until
+            measured on PointUMaze and PointNMaze.
     """
 
     checkpoint: str = ""
@@ -57,6 +61,7 @@ class PIDCRLConfig:
     aim_weight: float = 1.0
     sampler: str = ""
     steps: int = 0
+    project_to_free: bool = False
 
     def validate(self) -> "PIDCRLConfig":
         from pidcrl.overrides import ConfigError
@@ -65,6 +70,8 @@ class PIDCRLConfig:
             raise ConfigError(f"pidcrl needs k >= 1, every >= 1, steps >= 0 and temperature >= 0, got {self}")
         if self.selector not in SELECTORS:
             raise ConfigError(f"unknown pidcrl.selector {self.selector!r}; known: {', '.join(SELECTORS)}")
+        if self.project_to_free and self.selector != "average":
+            raise ConfigError(f"pidcrl.project_to_free applies to the average selector only, not to {self.selector!r}")
         if self.sampler not in ("", "ddim", "ddpm"):
             raise ConfigError(f"pidcrl.sampler must be 'ddim', 'ddpm' or empty, got {self.sampler!r}")
         if self.checkpoint and not Path(self.checkpoint).is_file():
@@ -132,7 +139,8 @@ class PIDCRL(Curriculum):
     def _build(self, networks: AgentNetworks) -> None:
         cfg = self.config
         self.selector = make_selector(cfg.selector, networks, temperature=cfg.temperature, q_weight=cfg.q_weight,
-                                      aim_weight=cfg.aim_weight, seed=int(torch.randint(2**31, (1,), generator=self.generator)))
+                                      aim_weight=cfg.aim_weight, spec=self.spec, project_to_free=cfg.project_to_free,
+                                      seed=int(torch.randint(2**31, (1,), generator=self.generator)))
         self.pipeline = Compose(self.inpainting, self.selector)
         if self._selector_state is not None:
             self.selector.generator.set_state(self._selector_state[0])

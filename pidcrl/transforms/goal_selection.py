@@ -8,7 +8,7 @@ selectors, ``selection_probs`` ``[..., k]``. Invalid candidates are never chosen
 
 Selectors (shared reference section 5):
 
-* :class:`AverageSelection` - the mean of the valid candidates.
+* :class:`AverageSelection` - the mean of the valid candidates (optionally moved out of a wall).
 * :class:`AIMSelection` - ``softmax(-f(s0, g) / temperature)``: ``f`` is the AIM potential
   (high near the goal, so ``-f(s0, g)`` is AIM's estimate of the temporal distance from the
   start state ``s0`` to ``g``): goals that AIM judges farther from the start are preferred. The
@@ -29,12 +29,15 @@ import abc
 import inspect
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
+
+from pidcrl.mazes import MazeSpec, get_maze
 
 __all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
            "SELECTORS", "register_selector", "make_selector", "twin_q_over_trajectory"]
@@ -116,11 +119,38 @@ class GoalSelection(Transform, abc.ABC):
 
 
 class AverageSelection(GoalSelection):
-    """The mean of the valid candidates (deterministic)."""
+    """The mean of the valid candidates (deterministic).
+
+    The mean of valid candidates on either side of a wall can lie inside it (on the U maze, one
+    candidate in each corridor: the mean is in the wall between them). With ``project_to_free``
+    a mean outside free space moves to the nearest point the agent's centre can reach
+    (:meth:`~pidcrl.mazes.MazeSpec.nearest_free` with the agent radius as margin).
+
+    Args:
+        spec: the maze (needed by ``project_to_free``).
+        project_to_free: move a mean that is not in free space to the nearest reachable point.
+        **kwargs: see :class:`GoalSelection`.
+    """
+
+    def __init__(self, *, spec: MazeSpec | str | None = None, project_to_free: bool = False, **kwargs):
+        if project_to_free and spec is None:
+            raise ValueError("AverageSelection(project_to_free=True) needs the maze: pass spec=")
+        super().__init__(**kwargs)
+        self.spec = None if spec is None else get_maze(spec)
+        self.project_to_free = bool(project_to_free)
 
     def choose(self, tensordict, goals, valid):
         w = valid.to(goals.dtype)[..., None]
-        return (goals * w).sum(-2) / w.sum(-2), None
+        mean = (goals * w).sum(-2) / w.sum(-2)
+        if self.project_to_free:
+            mean = self.to_free(mean)
+        return mean, None
+
+    def to_free(self, goals: Tensor) -> Tensor:
+        """``goals`` ``[B, 2]``, those outside free space moved to the nearest reachable point."""
+        g = goals.detach().cpu().double().numpy()
+        out = np.where(self.spec.is_free(g)[:, None], g, self.spec.nearest_free(g, margin=self.spec.agent_radius))
+        return torch.as_tensor(out, dtype=goals.dtype, device=goals.device)
 
 
 class ScoreSelection(GoalSelection):
