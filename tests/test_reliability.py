@@ -89,7 +89,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
 
 
 # the meta-NML classifier's parameters and optimiser state carry over between OUTPACE refreshes
-CLASSIFIERS = {"kernel": [], "meta_nml": ["outpace.classifier=meta_nml", "outpace.nml_hidden=16,16", "outpace.nml_epochs=20"]}
+CLASSIFIERS = {"kernel": [], "meta_nml": ["outpace.classifier=meta_nml", "outpace.nml_hidden=16,16", "outpace.nml_epochs=8"]}
 
 
 @pytest.mark.parametrize("classifier", sorted(CLASSIFIERS))
