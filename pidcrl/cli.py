@@ -107,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_report.add_argument("--reference", action="append", default=[], metavar="LABEL=GLOB",
                           help="evaluation CSVs to draw dashed beside the runs, e.g. the reference implementation's: "
                           "'PIDCRL (reference)=docs/results/reference/nmaze__mean__*.csv' (repeatable)")
+    p_report.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL_A", "LABEL_B"),
+                          help="rank-test two labels' steps to success 1.0 (Mann-Whitney U; repeatable)")
 
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
@@ -143,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     out[label] = directory
                 return out
 
-            print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference))}")
+            print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare])}")
         elif args.command == "train":
             _run(TrainConfig(maze=args.maze), args)
         elif args.command == "mazes":

@@ -14,7 +14,7 @@ from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_maze, save_figure
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
-           "steps_to_success", "find_runs", "write_report"]
+           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "write_report"]
 
 
 def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
@@ -144,8 +144,36 @@ def _summary(paths: Sequence[Path]) -> dict:
     return {"hits": hits, "reached": reached, "final": final, "wall": wall, "share": share}
 
 
+def bootstrap_ci(values: Sequence[float], *, confidence: float = 0.95, seed: int = 0) -> tuple[float, float] | None:
+    """Percentile bootstrap interval of the mean (``scipy.stats.bootstrap``, 10,000 resamples,
+    seeded); ``None`` for fewer than two values."""
+    from scipy.stats import bootstrap
+
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return None
+    if np.all(values == values[0]):
+        return float(values[0]), float(values[0])
+    res = bootstrap((values,), np.mean, confidence_level=confidence, n_resamples=10_000, method="percentile",
+                    random_state=np.random.default_rng(seed))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def rank_test(a: Sequence[float | None], b: Sequence[float | None]) -> dict[str, float]:
+    """Two-sided Mann-Whitney U test (``scipy.stats.mannwhitneyu``) of two methods' steps to the
+    first success 1.0 over independent seeds; a seed that never gets there (``None``) ranks after
+    every seed that does (as infinitely many steps)."""
+    from scipy.stats import mannwhitneyu
+
+    x = [np.inf if v is None else v for v in a]
+    y = [np.inf if v is None else v for v in b]
+    res = mannwhitneyu(x, y, alternative="two-sided")
+    return {"u": float(res.statistic), "p": float(res.pvalue), "n_a": len(x), "n_b": len(y)}
+
+
 def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str | Path, *, title: str = "",
-                 references: dict[str, str | Path | Sequence[str | Path]] | None = None) -> Path:
+                 references: dict[str, str | Path | Sequence[str | Path]] | None = None,
+                 compare: Sequence[tuple[str, str]] = ()) -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
     seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
     (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and
@@ -153,7 +181,10 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     there, as in the paper's Table I; final success; wall time; the share of it spent in the
     curriculum). ``references`` (label -> CSV files or a glob of them, for example the reference
     implementation's evaluation curves) are drawn dashed on the same axes, up to the longest of
-    this project's runs, and get rows of their own in the table. Returns ``report.md``'s path."""
+    this project's runs, and get rows of their own in the table. Each method's row has a 95 %
+    bootstrap interval of its mean steps (:func:`bootstrap_ci`, over the seeds that reach 1.0), and
+    each ``(a, b)`` pair of labels in ``compare`` a rank test (:func:`rank_test`). Returns
+    ``report.md``'s path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = {label: find_runs(d) for label, d in groups.items()}
@@ -164,11 +195,14 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
                         max_step=max(ours) if ours and refs else None)
     plot_success_curves(runs, out / "final_distance.png", title=title, metric="final_distance")
     lines = [f"# {title or 'Report'}", "", "![success](success.png) ![final distance](final_distance.png)", "",
-             "| method | seeds | steps to success 1.0 (mean +- std) | per seed | final success | wall time / seed (s) "
-             "| curriculum share of wall time |",
-             "|---|---|---|---|---|---|---|"]
+             "| method | seeds | steps to success 1.0 (mean +- std) | 95 % interval of the mean | per seed "
+             "| final success | wall time / seed (s) | curriculum share of wall time |",
+             "|---|---|---|---|---|---|---|---|"]
+    summaries = {label: _summary(paths) for label, paths in curves.items()}
     for label, paths in curves.items():
-        s = _summary(paths)
+        s = summaries[label]
+        ci = bootstrap_ci(s["reached"])
+        interval = "-" if ci is None else f"{ci[0]:,.0f}-{ci[1]:,.0f}"
         if s["reached"] and len(s["reached"]) == len(paths):
             steps = f"{np.mean(s['reached']):,.0f} +- {np.std(s['reached']):,.0f}"
         elif s["reached"]:
@@ -179,7 +213,17 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
         final = f"{np.mean(s['final']):.2f}" if s["final"] else "-"
         wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
         share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"
-        lines.append(f"| {label} | {len(paths)} | {steps} | {per_seed} | {final} | {wall} | {share} |")
+        lines.append(f"| {label} | {len(paths)} | {steps} | {interval} | {per_seed} | {final} | {wall} | {share} |")
+    if compare:
+        lines += ["", "Rank tests of the steps to the first success 1.0 (two-sided Mann-Whitney U over independent "
+                  "seeds; a seed that never gets there ranks last):", "", "| methods | seeds | U | p |", "|---|---|---|---|"]
+        for a, b in compare:
+            missing = [x for x in (a, b) if x not in summaries]
+            if missing:
+                raise ValueError(f"--compare names {missing[0]!r}, which is not a label of this report "
+                                 f"({', '.join(summaries)})")
+            t = rank_test(summaries[a]["hits"], summaries[b]["hits"])
+            lines.append(f"| {a} vs {b} | {t['n_a']} vs {t['n_b']} | {t['u']:.1f} | {t['p']:.3f} |")
     if refs:
         lines += ["", f"Dashed, and rows {', '.join(refs)}: curves given with `--reference` (each run's evaluation "
                   "file as it was shipped, its whole length in the table, drawn up to this report's longest run)."]

@@ -33,11 +33,11 @@ def test_report_table_and_figure(tmp_path):
     md = (tmp_path / "rep" / "report.md").read_text().splitlines()
     # every column, written out: steps to 1.0 as mean +- population std (2,667 +- 471 of 2,000, 3,000,
     # 3,000), the per-seed steps, the mean final success, the last wall time, the curriculum's share
-    assert "| A | 3 | 2,667 +- 471 | 2,000, 3,000, 3,000 | 1.00 | 30 | 25.0 % |" in md
-    assert "| B | 2 | - (1 of 2 seeds reach it) | 3,000, - | 0.50 | 30 | - |" in md
+    assert "| A | 3 | 2,667 +- 471 | 2,000-3,000 | 2,000, 3,000, 3,000 | 1.00 | 30 | 25.0 % |" in md
+    assert "| B | 2 | - (1 of 2 seeds reach it) | - | 3,000, - | 0.50 | 30 | - |" in md
     # several folders pooled under one label
     assert main(["report", f"AB={tmp_path / 'm1'},{tmp_path / 'm2'}", "--out", str(tmp_path / "pooled")]) == 0
-    assert "| AB | 5 | - (4 of 5 seeds reach it) | 2,000, 3,000, 3,000, 3,000, - | 0.80 | 30 | 25.0 % |" \
+    assert "| AB | 5 | - (4 of 5 seeds reach it) | 2,250-3,000 | 2,000, 3,000, 3,000, 3,000, - | 0.80 | 30 | 25.0 % |" \
         in (tmp_path / "pooled" / "report.md").read_text().splitlines()
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "rep" / "final_distance.png").read_bytes()[:4] == b"\x89PNG"
@@ -69,6 +69,28 @@ def test_report_draws_the_reference_curves_beside_the_runs(tmp_path):
     assert main(["report", f"ours={tmp_path / 'ours'}", "--reference", f"ref={ref / 'nmaze__mean__*.csv'}",
                  "--out", str(tmp_path / "rep")]) == 0
     md = (tmp_path / "rep" / "report.md").read_text().splitlines()
-    assert "| ours | 1 | 2,000 +- 0 | 2,000 | 1.00 | 30 | - |" in md
-    assert "| ref | 2 | 2,500 +- 500 | 3,000, 2,000 | 1.00 | - | - |" in md  # the reference's files have no wall time
+    assert "| ours | 1 | 2,000 +- 0 | - | 2,000 | 1.00 | 30 | - |" in md
+    assert "| ref | 2 | 2,500 +- 500 | 2,000-3,000 | 3,000, 2,000 | 1.00 | - | - |" in md  # the reference's files have no wall time
     assert (tmp_path / "rep" / "success.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_rank_test_and_bootstrap_interval():
+    from pidcrl.report import bootstrap_ci, rank_test
+
+    t = rank_test([1000, 2000], [3000, None])  # every seed of the first method reaches 1.0 sooner
+    assert t == {"u": 0.0, "p": 0.3333333333333333, "n_a": 2, "n_b": 2}  # the exact two-sided p for 2 vs 2
+    assert rank_test([3000, None], [1000, 2000])["u"] == 4.0
+    assert bootstrap_ci([5.0]) is None and bootstrap_ci([4.0, 4.0]) == (4.0, 4.0)
+    lo, hi = bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert 1.0 <= lo < 3.0 < hi <= 5.0 and bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0]) == (lo, hi)  # seeded
+
+
+def test_report_compares_two_methods(tmp_path):
+    for seed, curve in enumerate([[0, 1, 1], [1, 1, 1]]):
+        _eval_csv(tmp_path / "fast" / f"seed{seed}" / "eval.csv", curve)
+    for seed, curve in enumerate([[0, 0, 1], [0, 0, 0]]):
+        _eval_csv(tmp_path / "slow" / f"seed{seed}" / "eval.csv", curve)
+    assert main(["report", f"fast={tmp_path / 'fast'}", f"slow={tmp_path / 'slow'}", "--compare", "fast", "slow",
+                 "--out", str(tmp_path / "rep")]) == 0
+    assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 |" in (tmp_path / "rep" / "report.md").read_text()
+    assert main(["report", f"fast={tmp_path / 'fast'}", "--compare", "fast", "nope", "--out", str(tmp_path / "r2")]) == 2
