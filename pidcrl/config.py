@@ -49,6 +49,11 @@ class TrainConfig:
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         stop_after_solved: end the run after this many consecutive evaluations at success 1.0
             (0: run the whole budget); the summary says why the run ended.
+        overlap_curriculum: run the curriculum's network-free work (PIDCRL: heatmaps, inpainting,
+            marker recovery) on a thread of its own while the learner updates, each on one core;
+            the selection runs after the join, so a selector that reads the critic or AIM sees
+            the networks after this batch's updates (average: the same goals as without overlap).
+            ``curriculum_time_s`` in the summary then counts only the wait.
         agent: SAC settings.
         aim: AIM settings.
         outpace: OUTPACE settings (used when ``curriculum="outpace"``).
@@ -72,6 +77,7 @@ class TrainConfig:
     random_walk_buffer: float = 0.0
     record: bool = False
     stop_after_solved: int = 0
+    overlap_curriculum: bool = False
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)

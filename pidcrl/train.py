@@ -16,6 +16,7 @@ import random
 import shutil
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -239,6 +240,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     start = time.perf_counter() - counters["elapsed"]
     bar = tqdm(total=cfg.total_steps, initial=collected, disable=not progress, unit="step",
                desc=f"{spec.name} seed {cfg.seed}")
+    # overlap_curriculum: one worker thread for the curriculum's network-free work
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="curriculum") if cfg.overlap_curriculum else None
+
     def solved() -> bool:
         return 0 < cfg.stop_after_solved <= counters["solved_streak"]
 
@@ -256,24 +260,32 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         collected += data.numel()
         episode_success = data["next", "is_success"].any(-1)
 
-        t0 = time.perf_counter()
         goals = data["desired_goal"][:, 0]
-        torch.set_num_threads(cfg.num_threads)  # PIDCRL's inpainting is a batch of k images: 2 threads help
-        next_goals = curriculum.next_goals(data, networks)
-        torch.set_num_threads(1)
-        goal_transform.set_goals(next_goals, curriculum.walk_anchors() if cfg.random_walk_anchor == "candidates" else None)
-        counters["curriculum_time"] += time.perf_counter() - t0
-        _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
-                                 for i, (g, ok) in enumerate(zip(goals, episode_success))))
-        if recorder is not None:
-            recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
+
+        def adopt(next_goals):
+            """The next episodes' goals reach the env; the curriculum and dataset rows are written."""
+            goal_transform.set_goals(next_goals, curriculum.walk_anchors() if cfg.random_walk_anchor == "candidates" else None)
+            _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
+                                     for i, (g, ok) in enumerate(zip(goals, episode_success))))
+            if recorder is not None:
+                recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
+
+        if pool is None:
+            t0 = time.perf_counter()
+            torch.set_num_threads(cfg.num_threads)  # PIDCRL's inpainting is a batch of k images: 2 threads help
+            next_goals = curriculum.next_goals(data, networks)
+            torch.set_num_threads(1)
+            counters["curriculum_time"] += time.perf_counter() - t0
+            adopt(next_goals)
+        else:  # the network-free part of the proposal on its own thread (and core) during the updates
+            pending = pool.submit(curriculum.prepare, data)
 
         if collected >= counters["next_aim"]:
             counters["next_aim"] += cfg.aim.every_frames
             _train_aim(aim_loss, aim_optim, aim_buffer, cfg, run_dir, collected)
 
         if collected >= cfg.agent.init_random_frames:
-            torch.set_num_threads(cfg.num_threads)
+            torch.set_num_threads(cfg.num_threads if pool is None else 1)
             metrics = {}
             batches = training_batches(replay, int(data.numel() * cfg.agent.utd_ratio), batch_size=cfg.agent.batch_size,
                                        aim_loss=aim_loss,
@@ -285,6 +297,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)
             torch.set_num_threads(1)  # acting is batch-1 inference: one thread is fastest
+
+        if pool is not None:  # join: only the wait (and the selection) holds the loop up
+            t0 = time.perf_counter()
+            next_goals = curriculum.next_goals(data, networks, prepared=pending.result())
+            counters["curriculum_time"] += time.perf_counter() - t0
+            adopt(next_goals)
 
         while collected >= counters["next_eval"]:
             t0 = time.perf_counter()
@@ -309,6 +327,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         if solved():
             break
     bar.close()
+    if pool is not None:
+        pool.shutdown()
     collector.shutdown()
     if recorder is not None:
         recorder.close()
@@ -321,6 +341,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
                      else "step budget"),
          "curriculum_time_s": round(counters["curriculum_time"], 3),
          "eval_time_s": round(counters.get("eval_time", 0.0), 3),
+         "overlap_curriculum": cfg.overlap_curriculum,
          **({"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {})}, indent=2) + "\n")
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")

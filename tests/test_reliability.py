@@ -384,3 +384,18 @@ def test_a_failed_cli_start_leaves_its_directory_free(palettes, tmp_path, capsys
     assert "truncated" in capsys.readouterr().err and not out.exists()
     assert main(argv + ["--set", f"pidcrl.checkpoint={palettes['umaze']}"]) == 0
     assert (out / "summary.json").is_file()
+
+
+def test_overlapped_curriculum_gives_the_same_run(tmp_path):
+    """The inpainting on its own thread during the updates: with the average selector (which reads
+    no network) every goal and evaluation is that of the loop without overlap; with a selector
+    that reads the critic and AIM (after the join) the run is still reproducible."""
+    extra = ["curriculum=pidcrl", "record=false", "pidcrl.k=4", "total_steps=300", "checkpoint_every=0"]
+    train(run_config(*extra, "pidcrl.selector=average"), tmp_path / "plain", progress=False)
+    train(run_config(*extra, "pidcrl.selector=average", "overlap_curriculum=true"), tmp_path / "overlap", progress=False)
+    assert curves_without_dataset(tmp_path / "plain") == curves_without_dataset(tmp_path / "overlap")
+    summary = json.loads((tmp_path / "overlap" / "summary.json").read_text())
+    assert summary["overlap_curriculum"] and summary["curriculum_stats"]["calls"] == 3
+    for name in ("a", "b"):
+        train(run_config(*extra, "pidcrl.selector=aim_q", "overlap_curriculum=true"), tmp_path / name, progress=False)
+    assert curves_without_dataset(tmp_path / "a") == curves_without_dataset(tmp_path / "b")

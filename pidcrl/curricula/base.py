@@ -53,10 +53,17 @@ class Curriculum(abc.ABC):
         """Goals ``[num_envs, 2]`` of the first episodes: the final goal (Algorithm 1, line 3)."""
         return self.final_goal.expand(num_envs, 2).clone()
 
+    def prepare(self, episodes: TensorDictBase) -> Any:
+        """The part of the next goals' work that reads no network of the agent, for a loop that
+        runs it while the learner updates (``overlap_curriculum``); its result is passed to
+        :meth:`next_goals` as ``prepared``. Default: nothing to prepare (``None``)."""
+        return None
+
     @abc.abstractmethod
-    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks, prepared: Any = None) -> torch.Tensor:
         """Goals ``[B, 2]`` for the next episodes, given the finished episodes ``[B, T]``
-        (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...)."""
+        (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...) and what
+        :meth:`prepare` returned for them (``None`` when it was not called)."""
 
     def walk_anchors(self) -> torch.Tensor | None:
         """Points ``[B, n, 2]`` (NaN: none) the random walk after success may centre on
@@ -75,5 +82,5 @@ class NoCurriculum(Curriculum):
 
     name = "none"
 
-    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks, prepared: Any = None) -> torch.Tensor:
         return self.initial_goals(episodes.shape[0])

@@ -195,7 +195,7 @@ class OUTPACE(Curriculum):
         return self.goal_set
 
     # ------------------------------------------------------------ interface
-    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks, prepared=None) -> torch.Tensor:
         positions = episode_positions(episodes).detach()
         self.pool.extend(positions.unbind(0))
         self.episodes_seen += positions.shape[0]

@@ -146,25 +146,49 @@ class PIDCRL(Curriculum):
             self.selector.generator.set_state(self._selector_state[0])
             self.selector.fallbacks = self._selector_state[1]
 
-    def propose(self, episodes: TensorDictBase, networks: AgentNetworks) -> TensorDictBase:
-        """Runs the transform chain on finished episodes ``[B, T]``; returns the ``[B]`` TensorDict
-        with the heatmaps, candidates, validity, selection and the chosen ``curriculum_goal``."""
-        if self.pipeline is None:
-            self._build(networks)
+    def _due(self) -> bool:
+        """Whether the next call inpaints (every ``every``-th batch, and the first)."""
+        return self._last is None or self.batches % self.config.every == 0
+
+    def candidates_of(self, episodes: TensorDictBase) -> TensorDictBase:
+        """Heatmaps and inpainted candidates of finished episodes ``[B, T]`` -> ``[B]``: the part
+        of a proposal that reads no network of the agent (the selection reads them)."""
         td = self.heatmap(episodes)  # [B]: last step + heatmap
         td.set("start", episodes.get("achieved_goal")[:, 0])
         # the fallback: the finished episode's curriculum goal (not a random-walk goal set after success)
         td.set("desired_goal", episodes.get("desired_goal")[:, 0])
         td.set("episode", episodes.select("observation", "action"))
-        return self.pipeline(td)
+        return self.inpainting(td)
 
-    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks) -> torch.Tensor:
+    def propose(self, episodes: TensorDictBase, networks: AgentNetworks,
+                prepared: TensorDictBase | None = None) -> TensorDictBase:
+        """Runs the transform chain on finished episodes ``[B, T]`` (from ``prepared``, the
+        :meth:`candidates_of` them, when given); returns the ``[B]`` TensorDict with the heatmaps,
+        candidates, validity, selection and the chosen ``curriculum_goal``."""
+        if self.pipeline is None:
+            self._build(networks)
+        return self.selector(prepared if prepared is not None else self.candidates_of(episodes))
+
+    def prepare(self, episodes: TensorDictBase) -> TensorDictBase | None:
+        """The candidates of a batch that is due for inpainting (:meth:`candidates_of`), else
+        ``None``; reads no network, so it may run while the learner updates."""
+        if not self._due():
+            return None
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            td = self.candidates_of(episodes)
+        self.time_s += time.perf_counter() - t0
+        return td
+
+    def next_goals(self, episodes: TensorDictBase, networks: AgentNetworks,
+                   prepared: TensorDictBase | None = None) -> torch.Tensor:
+        due = self._due()
         self.batches += 1
-        if self._last is not None and (self.batches - 1) % self.config.every:
+        if not due:
             return self._last.clone()
         t0 = time.perf_counter()
         with torch.no_grad():
-            td = self.propose(episodes, networks)
+            td = self.propose(episodes, networks, prepared)
         self.calls += 1
         self.candidates += td["candidate_valid"].numel()
         self.valid += int(td["candidate_valid"].sum())
