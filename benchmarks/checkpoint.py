@@ -21,6 +21,7 @@ from pidcrl.agent import make_her_replay_buffer
 from pidcrl.checkpoint import load_checkpoint, save_checkpoint
 from pidcrl.mazes import get_maze
 from pidcrl.train import _buffer_state, _load_buffer_state
+from pidcrl.hardware import describe
 
 
 def transitions(n: int) -> TensorDict:
@@ -32,6 +33,7 @@ def transitions(n: int) -> TensorDict:
 
 
 def main() -> None:
+    print(describe())  # every figure below is of this CPU
     spec = get_maze("PointUMaze")
     print("| steps in the buffer | checkpoint size | write | read + restore |")
     print("|---|---|---|---|")

@@ -35,6 +35,7 @@ import pidcrl.objectives.fast_sac as fast_sac  # noqa: E402
 from pidcrl.agent import SACConfig  # noqa: E402
 from pidcrl.mazes import get_maze  # noqa: E402
 from pidcrl.train import mark_success_terminal, sample_batches, training_batches  # noqa: E402
+from pidcrl.hardware import describe  # noqa: E402
 
 SPEC = get_maze("PointUMaze")
 
@@ -95,6 +96,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=7)
     args = parser.parse_args()
+    print(describe())  # every figure below is of this CPU
     torch.set_num_threads(args.threads)
     clock = time.process_time if args.threads == 1 else time.perf_counter
     print(f"== learner overheads, {args.threads} thread(s), median of {args.rounds} interleaved rounds "

@@ -20,6 +20,7 @@ import torch
 
 from pidcrl.palette import SamplerConfig, load_palette
 from pidcrl.palette.evaluate import evaluate_palette, held_out_episodes
+from pidcrl.hardware import describe
 
 COLUMNS = ["valid_fraction", "distance_mean", "distance_min", "diversity", "status_no_marker",
            "status_several_markers"]
@@ -47,6 +48,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=20, help="calls per latency figure")
     p.add_argument("--json", help="also write the figures to this file")
     args = p.parse_args()
+    print(describe())  # every figure below is of this CPU
 
     palette = load_palette(args.checkpoint)
     held = held_out_episodes(palette, args.data)

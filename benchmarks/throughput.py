@@ -39,6 +39,7 @@ from pidcrl.envs import PointMazeVectorEnv
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
 from pidcrl.train import STORED_KEYS, train, training_batches
+from pidcrl.hardware import describe
 
 
 def timed(fn, n):
@@ -187,6 +188,7 @@ def main():
     parser.add_argument("--skip-updates", action="store_true", help="skip the updates/s section")
     parser.add_argument("--skip-train", action="store_true", help="skip the whole training runs")
     args = parser.parse_args()
+    print(describe())  # every figure below is of this CPU
     q = 10 if args.quick else 1
     torch.set_num_threads(1)
     spec = get_maze("PointUMaze")

@@ -23,6 +23,7 @@ from throughput import steady_rate  # noqa: E402
 from pidcrl.agent import SACConfig  # noqa: E402
 from pidcrl.config import TrainConfig  # noqa: E402
 from pidcrl.train import train  # noqa: E402
+from pidcrl.hardware import describe
 
 PATHS = (("plain", dict(update="plain")), ("fast", dict(update="fast")), ("fast bf16", dict(update="fast", bf16=True)))
 
@@ -31,6 +32,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=6000)
     args = parser.parse_args()
+    print(describe())  # every figure below is of this CPU
     for threads in (1, 2):
         plain = None
         for name, kw in PATHS:
