@@ -151,9 +151,11 @@ def test_recipe_phase_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         run_recipe(point_nmaze.RECIPE, recipe_argv("palette", tmp_path))
     assert "run the `teacher` phase first" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # PointNMaze has no shipped Palette checkpoint
-        run_recipe(point_nmaze.RECIPE, recipe_argv("pidcrl", tmp_path))
-    assert "ships no Palette checkpoint for PointNMaze" in capsys.readouterr().err
+    import point_spiralmaze
+
+    with pytest.raises(SystemExit):  # PointSpiralMaze has no shipped Palette checkpoint
+        run_recipe(point_spiralmaze.RECIPE, recipe_argv("pidcrl", tmp_path))
+    assert "ships no Palette checkpoint for PointSpiralMaze" in capsys.readouterr().err
 
 
 def test_cli_reports_bad_input(capsys):
