@@ -150,7 +150,13 @@ class AIMConfig:
 
 @dataclass
 class SACAgent:
-    """Everything one SAC learner holds."""
+    """Everything one SAC learner holds.
+
+    Its update runs torchrl's ``SACLoss`` (``update="plain"``) or
+    :class:`~pidcrl.objectives.FastSACUpdate` (``"fast"``, the same losses on plain tensors): a
+    change to the loss must be made on both paths;
+    ``tests/test_fast_sac.py::test_fast_update_matches_sacloss`` fails when they disagree.
+    """
 
     actor: ProbabilisticActor
     qvalue: ValueOperator

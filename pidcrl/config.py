@@ -13,7 +13,7 @@ from pidcrl.agent import AIMConfig, SACConfig
 from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
 from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.mazes import get_maze
-from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, Range, _tuples, apply_overrides, check_numbers
+from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, Range, apply_overrides, check_numbers, config_from_dict
 from pidcrl.palette.model import PaletteCheckpointError
 
 __all__ = ["TrainConfig", "apply_overrides", "ConfigError", "CURRICULA"]
@@ -120,12 +120,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        data = dict(data)
-        agent = SACConfig(**_tuples(data.pop("agent", {})))
-        aim = AIMConfig(**_tuples(data.pop("aim", {})))
-        outpace = OutpaceConfig(**_tuples(data.pop("outpace", {})))
-        pidcrl = PIDCRLConfig(**_tuples(data.pop("pidcrl", {})))
-        return cls(agent=agent, aim=aim, outpace=outpace, pidcrl=pidcrl, **data)
+        """From a (JSON) dict: nested sections built generically, keys it lacks at their
+        defaults, an unknown key refused (:func:`~pidcrl.overrides.config_from_dict`)."""
+        return config_from_dict(cls, data)
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":

@@ -122,10 +122,6 @@ def config_from_dict(cls, data: dict[str, Any]):
     return cls(**kwargs)
 
 
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 def _parse_value(text: str, current: Any) -> Any:
     if isinstance(current, bool):
         if text.lower() in ("1", "true", "yes", "on"):

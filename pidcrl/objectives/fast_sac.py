@@ -10,6 +10,10 @@ drops is the per-call cost of building TensorDicts, ``vmap`` over the twin Q-net
 ``to_module`` parameter swaps and the distribution objects (about a third of an fp32 update at
 the default sizes); ``bf16=True`` then runs the big matmuls on the CPU's bf16 units.
 
+A change to the loss must be made on both paths: here and in the plain path's
+:meth:`pidcrl.agent.SACAgent.update` (torchrl's ``SACLoss``).
+``tests/test_fast_sac.py::test_fast_update_matches_sacloss`` fails when the two disagree.
+
 Semantics copied from torchrl 0.15 (``torchrl/objectives/sac.py``):
 
 * ``alpha = exp(log_alpha)`` after clamping ``log_alpha`` in place to
