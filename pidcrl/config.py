@@ -25,7 +25,7 @@ class TrainConfig:
 
     Attributes:
         maze: registered maze name.
-        curriculum: ``"none"`` (aim straight at the final goal) or ``"outpace"``.
+        curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"`` or ``"pidcrl"``.
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one

@@ -190,3 +190,11 @@ def test_average_moved_out_of_a_wall_with_project_to_free():
                                torch.tensor([[2.0, 1.8]]))
     with pytest.raises(ValueError, match="needs the maze"):
         AverageSelection(project_to_free=True)
+
+
+def test_make_selector_refuses_a_setting_no_selector_takes():
+    from pidcrl.transforms.goal_selection import make_selector
+
+    assert isinstance(make_selector("average", temperature=2.0, seed=0), AverageSelection)  # a shared setting
+    with pytest.raises(TypeError, match="'temprature'"):
+        make_selector("average", temprature=2.0)

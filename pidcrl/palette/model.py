@@ -170,7 +170,8 @@ class PaletteConfig:
             weight, fewer missing markers but more second ones).
         ema_decay: decay of the EMA weights used for sampling, with warm-up
             ``min(ema_decay, (1 + n) / (10 + n))``.
-        holdout_fraction: last fraction of the recorded episodes kept out of training (evaluation).
+        holdout_fraction: fraction of the recorded episodes kept out of training (evaluation),
+            spread evenly over the recording (:func:`pidcrl.palette.train.split_episodes`).
         max_step: train (and evaluate) on the episodes recorded up to this env step only (0: all).
             A teacher that keeps running after it has converged records mostly episodes that end
             on the final goal, whose next goal is that same goal: on PointNMaze (teacher at

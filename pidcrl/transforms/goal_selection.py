@@ -292,8 +292,21 @@ def register_selector(name: str, cls: type[GoalSelection]) -> type[GoalSelection
     return cls
 
 
+def _init_parameters(cls) -> set[str]:
+    """Keyword arguments a class (or a base it forwards ``**kwargs`` to) takes."""
+    accepted = set()
+    for klass in cls.__mro__:
+        if "__init__" in vars(klass):
+            accepted |= set(inspect.signature(klass.__init__).parameters)
+    return accepted
+
+
 def make_selector(name: str, networks: Any = None, **kwargs) -> GoalSelection:
-    """The selector called ``name``, built from the agent's ``networks`` when it needs them."""
+    """The selector called ``name``, built from the agent's ``networks`` when it needs them.
+
+    ``kwargs`` are the curriculum's selector settings: each selector takes those it knows
+    (``temperature`` means nothing to averaging); a name no registered selector takes is refused.
+    """
     if name not in SELECTORS:
         import difflib
 
@@ -301,10 +314,12 @@ def make_selector(name: str, networks: Any = None, **kwargs) -> GoalSelection:
         hint = f" Did you mean {close[0]!r}?" if close else ""
         raise ValueError(f"unknown goal selector {name!r}.{hint} Known: {', '.join(SELECTORS)}")
     cls = SELECTORS[name]
-    accepted = set()
-    for klass in cls.__mro__:  # keyword arguments the class (or a base it forwards **kwargs to) takes
-        if "__init__" in vars(klass):
-            accepted |= set(inspect.signature(klass.__init__).parameters)
+    known = set().union(*(_init_parameters(c) for c in SELECTORS.values())) | {"networks"}
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise TypeError(f"make_selector got {', '.join(map(repr, unknown))}, which no selector takes "
+                        f"(known settings: {', '.join(sorted(known - {'self', 'args', 'kwargs'}))})")
+    accepted = _init_parameters(cls)
     kwargs = {k: v for k, v in kwargs.items() if k in accepted}
     if hasattr(cls, "from_networks"):
         if networks is None:
