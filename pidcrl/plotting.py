@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
-__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure"]
+__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "plot_success_curves",
+           "plot_curriculum_goals"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -138,3 +141,91 @@ def save_maze_figure(path: str | Path, spec, *, figsize: tuple[float, float] = (
     fig, ax = plt.subplots(figsize=figsize)
     plot_maze(ax, spec, **kwargs)
     return save_figure(fig, path, dpi=dpi)
+
+
+# --------------------------------------------------------------- run curves
+def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a numeric CSV with a header (``eval.csv``, ``curriculum.csv``) as float arrays.
+
+    The reference implementation's evaluation files (``shared/reference-results``: columns
+    ``episode, episode_reward, episode_success_rate, step``) read as well: their
+    ``episode_success_rate`` is this project's ``success_rate``."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    if "success_rate" not in cols and "episode_success_rate" in cols:
+        cols["success_rate"] = cols["episode_success_rate"]
+    return cols
+
+
+
+def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "",
+                        metric: str = "success_rate", dashed: Sequence[str] = (), max_step: float | None = None) -> Path:
+    """Plots an ``eval.csv`` column (the success rate by default) against steps, one line per
+    group (mean over its ``eval.csv`` files, with a +-std band where a group has several
+    seeds). Seeds are cut to the shortest. Groups named in ``dashed`` (the reference
+    implementation's curves) are drawn dashed; ``max_step`` limits the x axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    for label, paths in groups.items():
+        runs = [read_csv_columns(p) for p in paths]
+        runs = [r for r in runs if r and metric in r]
+        if not runs:
+            continue
+        n = min(len(r["step"]) for r in runs)
+        steps = runs[0]["step"][:n]
+        values = np.stack([r[metric][:n] for r in runs])
+        mean, std = values.mean(0), values.std(0)
+        line, = ax.plot(steps, mean, label=f"{label} ({len(runs)} run{'s' if len(runs) > 1 else ''})",
+                        linestyle="--" if label in dashed else "-")
+        if len(runs) > 1:
+            lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
+            ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(metric.replace("_", " "))
+    if metric == "success_rate":
+        ax.set_ylim(-0.02, 1.02)
+    if max_step:
+        ax.set_xlim(0, max_step)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    if ax.lines:
+        ax.legend(loc="upper left", fontsize=8)
+    return save_figure(fig, out)
+
+
+def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, panels: int = 4,
+                          title: str = "") -> Path:
+    """The curriculum goals of a run on the maze (the paper's Fig. 5): ``panels`` maze panels,
+    one per equal slice of the run's steps, each goal coloured by the step it was set at, the
+    final goal as a star."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = read_csv_columns(curriculum_csv)
+    steps = cols.get("step", np.zeros(0))
+    goals = np.stack([cols["goal_x"], cols["goal_y"]], -1) if len(steps) else np.zeros((0, 2))
+    edges = np.linspace(0, steps.max() if len(steps) else 1, panels + 1)
+    xmin, xmax, ymin, ymax = spec.extent
+    fig, axes = plt.subplots(1, panels, figsize=(2.6 * panels, 2.6 * (ymax - ymin) / (xmax - xmin) + 0.6), dpi=120,
+                             squeeze=False)
+    norm = matplotlib.colors.Normalize(vmin=0, vmax=max(edges[-1], 1))
+    for k, ax in enumerate(axes[0]):
+        sel = (steps > edges[k]) & (steps <= edges[k + 1]) if k else (steps <= edges[1])
+        plot_maze(ax, spec, goals=goals[sel], goal_kwargs={"c": steps[sel], "cmap": "viridis", "norm": norm,
+                                                           "marker": "o", "s": 10, "linewidths": 0})
+        ax.scatter(*spec.goal, marker="*", s=120, c="tab:red", zorder=4)
+        ax.set_title(f"steps {edges[k]:,.0f}-{edges[k + 1]:,.0f}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_figure(fig, out)

@@ -37,7 +37,7 @@ from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
-from pidcrl.report import plot_curriculum_goals, plot_success_curves
+from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["train", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
