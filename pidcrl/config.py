@@ -98,7 +98,7 @@ class TrainConfig:
         if self.logger not in ("csv", "tensorboard"):
             raise ConfigError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}")
         if self.curriculum not in CURRICULA:
-            close = difflib.get_close_matches(self.curriculum, CURRICULA, n=1)
+            close = difflib.get_close_matches(self.curriculum, list(CURRICULA), n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown curriculum {self.curriculum!r}.{hint} Known: {', '.join(CURRICULA)}")
         self.agent.validate()

@@ -10,6 +10,7 @@ every ``aim.every_frames`` steps.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import random
@@ -189,7 +190,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
     replay = make_her_replay_buffer(spec, cfg.agent)
     walk_buffer = make_her_replay_buffer(spec, cfg.agent) if cfg.random_walk_buffer > 0 else None
-    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, outpace=cfg.outpace, pidcrl=cfg.pidcrl)
+    # each curriculum takes its own section of the config (CURRICULA), by name
+    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed,
+                                 **{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
+                                    if dataclasses.is_dataclass(getattr(cfg, f.name))})
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
     goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
                                     resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)

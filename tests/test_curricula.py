@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from pidcrl.curricula import (OUTPACE, AgentNetworks, KernelGoalClassifier, NoCurriculum, OutpaceConfig,
+from pidcrl.curricula import (OUTPACE, AgentNetworks, Curriculum, KernelGoalClassifier, NoCurriculum, OutpaceConfig,
                               candidate_states, episode_positions, make_curriculum)
 from pidcrl.curricula.meta_nml import MetaNMLClassifier
 from pidcrl.dataset import DatasetError, TrajectoryRecorder, load_trajectories
@@ -256,3 +256,25 @@ def test_outpace_state_dict_resumes_bit_for_bit(classifier):
         probe = torch.tensor([[4.0, 0.0], [8.0, 8.0]])  # and the next refresh (which also steps the optimiser)
         p_ref = reference.classifier.fit(probe, probe).prob(probe)
         assert torch.equal(resumed.classifier.fit(probe, probe).prob(probe), p_ref)
+
+
+def test_a_new_curriculum_is_one_registered_class():
+    from pidcrl.config import TrainConfig
+    from pidcrl.curricula import CURRICULA, register_curriculum
+
+    class Corner(Curriculum):
+        name = "corner"
+
+        def next_goals(self, episodes, networks, prepared=None):
+            return torch.tensor([[8.0, 0.0]]).expand(episodes.shape[0], 2).clone()
+
+    register_curriculum("corner", Corner)
+    try:
+        TrainConfig(curriculum="corner").validate()
+        cur = make_curriculum("corner", U, seed=0)
+        torch.testing.assert_close(cur.next_goals(_episodes(torch.zeros(2, 5, 2)), None), torch.tensor([[8.0, 0.0]] * 2))
+        with pytest.raises(ValueError, match="registered already"):
+            register_curriculum("corner", Corner)
+        assert isinstance(make_curriculum("outpace", U, outpace=OutpaceConfig(top_k=3)), OUTPACE)
+    finally:
+        CURRICULA.pop("corner")

@@ -7,18 +7,32 @@ from pidcrl.curricula.pidcrl import PIDCRL, PIDCRLConfig, shipped_checkpoint
 
 __all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "OUTPACE", "OutpaceConfig", "KernelGoalClassifier",
            "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "candidate_states", "episode_positions",
-           "make_curriculum", "CURRICULA"]
+           "make_curriculum", "register_curriculum", "CURRICULA"]
 
-CURRICULA = ("none", "outpace", "pidcrl")
+#: Registered curricula: name -> (class, the TrainConfig section holding its settings or None).
+CURRICULA: dict[str, tuple[type[Curriculum], str | None]] = {}
 
 
-def make_curriculum(name: str, spec, *, seed: int = 0, outpace: OutpaceConfig | None = None,
-                    pidcrl: PIDCRLConfig | None = None) -> Curriculum:
-    """The curriculum called ``name`` (one of :data:`CURRICULA`)."""
-    if name == "none":
-        return NoCurriculum(spec, seed=seed)
-    if name == "outpace":
-        return OUTPACE(spec, outpace, seed=seed)
-    if name == "pidcrl":
-        return PIDCRL(spec, pidcrl, seed=seed)
-    raise ValueError(f"unknown curriculum {name!r}; known: {', '.join(CURRICULA)}")
+def register_curriculum(name: str, cls: type[Curriculum], *, config: str | None = None, overwrite: bool = False) -> None:
+    """Makes ``cls`` selectable as ``curriculum=name``; ``config`` names the ``TrainConfig``
+    section whose dataclass is passed to it (``cls(spec, settings, seed=...)``), ``None`` for a
+    curriculum without settings (``cls(spec, seed=...)``)."""
+    if name in CURRICULA and not overwrite:
+        raise ValueError(f"a curriculum named {name!r} is registered already; pass overwrite=True to replace it")
+    CURRICULA[name] = (cls, config)
+
+
+register_curriculum("none", NoCurriculum)
+register_curriculum("outpace", OUTPACE, config="outpace")
+register_curriculum("pidcrl", PIDCRL, config="pidcrl")
+
+
+def make_curriculum(name: str, spec, *, seed: int = 0, **settings) -> Curriculum:
+    """The curriculum registered as ``name`` (:data:`CURRICULA`); ``settings`` are the config
+    sections by name (``outpace=OutpaceConfig(...)``, ``pidcrl=...``), each curriculum takes its own."""
+    if name not in CURRICULA:
+        raise ValueError(f"unknown curriculum {name!r}; known: {', '.join(CURRICULA)}")
+    cls, section = CURRICULA[name]
+    if section is None:
+        return cls(spec, seed=seed)
+    return cls(spec, settings.get(section), seed=seed)
