@@ -12,136 +12,40 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import random
-import shutil
 import time
-import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 from torchrl.collectors import Collector
-from torchrl.data import ReplayBuffer
-from torchrl.envs import EnvBase
 from torchrl.record.loggers import get_logger
 
-from pidcrl.agent import SACAgent, make_aim, make_her_replay_buffer, make_sac_agent
-from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from pidcrl.config import ConfigError, TrainConfig
-from pidcrl.curricula import AgentNetworks, Curriculum, episode_positions, make_curriculum
+from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.batches import STORED_KEYS, mark_success_terminal, sample_batches, split_random_walk, training_batches
+from pidcrl.config import TrainConfig
+from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
 from pidcrl.mazes import get_maze
-from pidcrl.objectives import AIMLoss
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
+from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, check_run_dir, has_checkpoint,
+                              load_run_checkpoint, prepare_run_dir, save_run, truncate_after)
 from pidcrl.transforms import CurriculumGoal
 
-__all__ = ["train", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint", "TrainingDivergedError", "sample_batches",
-           "training_batches", "split_random_walk", "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS"]
-
-# What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
-STORED_KEYS = [
-    "observation", "achieved_goal", "desired_goal", "action",
-    ("next", "observation"), ("next", "achieved_goal"), ("next", "desired_goal"), ("next", "reward"),
-    ("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "is_success"),
-]
-CHECKPOINT_FORMAT = "pidcrl-agent-2"
-CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
-CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
-EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
-
-
-def sample_batches(buffer, n: int, batch_size: int, *, prepare=None, walk_buffer=None, walk_share: float = 0.0):
-    """``n`` independent batches from one buffer call: one sample of ``n * batch_size``
-    transitions, shuffled (HER relabels the head of a sample), passed through ``prepare``
-    (``TensorDict -> TensorDict``, per-transition work done once for all ``n`` batches) and split.
-    With a non-empty ``walk_buffer``, a ``walk_share`` of the transitions come from it instead
-    (one sample of it, shuffled in with the rest)."""
-    if n <= 0:
-        return []
-    k = int(round(n * batch_size * walk_share)) if walk_buffer is not None and len(walk_buffer) else 0
-    big = buffer.sample(n * batch_size - k)
-    if k:
-        big = torch.cat([big, walk_buffer.sample(k)])
-    big = big[torch.randperm(len(big))]
-    if prepare is not None:
-        big = prepare(big)
-    return big.split(batch_size)
-
-
-def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, success_threshold: float | None = None,
-                     walk_buffer=None, walk_share: float = 0.0):
-    """The ``n`` SAC batches of one learner phase, each transition's reward and flags set once
-    for all of them (the AIM potential does not change during the phase): the next goal set to
-    the transition's goal (so a random-walk switch does not leak into the bootstrap), success
-    marked terminal when ``success_threshold`` is given (:func:`mark_success_terminal`), and
-    the AIM reward (:meth:`AIMLoss.reward`). ``walk_buffer`` and ``walk_share``: see
-    :func:`sample_batches`."""
-
-    def prepare(batch):
-        batch.set_(("next", "desired_goal"), batch["desired_goal"])
-        if success_threshold is not None:
-            mark_success_terminal(batch, success_threshold)
-        return aim_loss.reward(batch)
-
-    return sample_batches(buffer, n, batch_size, prepare=prepare, walk_buffer=walk_buffer, walk_share=walk_share)
-
-
-def split_random_walk(episodes):
-    """Whole episodes ``[B, T]`` -> ``(curriculum, walk)`` transitions, each flat and in episode
-    order: ``walk`` are the steps after success, whose goal is a random-walk goal (it differs
-    from the episode's first goal). The last curriculum step before a walk is marked truncated
-    (and done), so that each part stores whole segments and HER's future goals stay inside them."""
-    goals = episodes["desired_goal"]
-    walk = (goals != goals[:, :1]).any(-1)  # [B, T]
-    end = ~walk & torch.cat([walk[:, 1:], torch.zeros_like(walk[:, :1])], 1)
-    curriculum = episodes[~walk]  # boolean indexing copies: the input is left as it was
-    cut = end[~walk]
-    for key in (("next", "truncated"), ("next", "done")):
-        curriculum[key][cut] = True
-    return curriculum, episodes[walk]
-
-
-def mark_success_terminal(batch, threshold: float) -> None:
-    """Marks transitions that end within ``threshold`` of their (possibly relabelled) goal as
-    terminal, in place: SAC's target then does not bootstrap past them (the reference's
-    ``done_on_success``). The env's own ``terminated`` flag would be stale after relabelling."""
-    success = (batch["next", "achieved_goal"] - batch["next", "desired_goal"]).norm(dim=-1, keepdim=True) <= threshold
-    batch.set_(("next", "terminated"), success)
-    batch.set_(("next", "done"), success | batch["next", "truncated"])
-
-
-def _check_run_dir(run_dir: Path, *, overwrite: bool) -> None:
-    if (run_dir / "config.json").exists() and not overwrite:
-        raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
-                          "continue it or --overwrite to replace it")
-
-
-def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
-    """Creates ``run_dir`` and writes ``config.json``.
-
-    Raises:
-        ConfigError: when ``run_dir`` already holds a run (pass ``overwrite=True`` to replace it).
-    """
-    run_dir = Path(run_dir)
-    _check_run_dir(run_dir, overwrite=overwrite)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if overwrite:
-        for name in ("eval.csv", "curriculum.csv", *CHECKPOINTS, "summary.json", "success.png", "curriculum.png"):
-            (run_dir / name).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "dataset", ignore_errors=True)
-        shutil.rmtree(run_dir / "logs", ignore_errors=True)
-    cfg.save(run_dir / "config.json")
-    return run_dir
-
+# the run's directory and state live in pidcrl.run_state, the learner's batches in pidcrl.batches;
+# their public names are re-exported here, where the loop's users look for them
+__all__ = ["train", "TrainingDivergedError", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint",
+           "sample_batches", "training_batches", "split_random_walk", "mark_success_terminal", "STORED_KEYS",
+           "EVAL_COLUMNS", "CURRICULUM_COLUMNS"]
 
 class TrainingDivergedError(RuntimeError):
     """A non-finite loss or Q-value: the run stops and its last good checkpoint is kept."""
+
+
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, resume: bool = False,
@@ -174,7 +78,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         state = load_run_checkpoint(run_dir, cfg)
     else:
         state = None
-        _check_run_dir(run_dir, overwrite=overwrite)
+        check_run_dir(run_dir, overwrite=overwrite)
     spec = get_maze(cfg.maze)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -199,7 +103,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
                                     resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)
     goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
     env.append_transform(goal_transform)
-    parts = _RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, walk_buffer=walk_buffer,
+    parts = RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, walk_buffer=walk_buffer,
                       aim_buffer=aim_buffer,
                       curriculum=curriculum, goal_transform=goal_transform, env=env, eval_env=eval_env)
 
@@ -221,7 +125,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
     if state:
         cfg.save(run_dir / "config.json")
-        _truncate_after(run_dir, collected)
+        truncate_after(run_dir, collected)
     else:
         prepare_run_dir(run_dir, cfg, overwrite=overwrite)
         _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
@@ -324,7 +228,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         if next_ckpt is not None and collected >= next_ckpt:
             next_ckpt += cfg.checkpoint_every
             counters["elapsed"] = time.perf_counter() - start
-            _save(run_dir, cfg, parts, collected, counters)
+            save_run(run_dir, cfg, parts, collected, counters)
             saved_step = collected
         bar.update(data.numel())
         bar.set_postfix(success=f"{counters['last_success']:.2f}", fps=f"{collected / (time.perf_counter() - start):.0f}")
@@ -338,7 +242,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         recorder.close()
     counters["elapsed"] = time.perf_counter() - start
     if saved_step != collected:
-        _save(run_dir, cfg, parts, collected, counters)
+        save_run(run_dir, cfg, parts, collected, counters)
     (run_dir / "summary.json").write_text(json.dumps(
         {"steps": collected, "wall_time_s": round(counters["elapsed"], 3),
          "stopped": (f"solved: {cfg.stop_after_solved} consecutive evaluations at success 1.0" if solved()
@@ -353,146 +257,6 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
                           title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
     return eval_path
 
-
-@dataclass
-class _RunParts:
-    """The stateful pieces of a run, saved and restored together."""
-
-    agent: SACAgent
-    aim_loss: AIMLoss
-    aim_optim: torch.optim.Optimizer
-    replay: ReplayBuffer
-    walk_buffer: ReplayBuffer | None
-    aim_buffer: ReplayBuffer
-    curriculum: Curriculum
-    goal_transform: CurriculumGoal
-    env: EnvBase
-    eval_env: EnvBase
-
-    def state_dict(self) -> dict:
-        agent = self.agent
-        return {
-            "sac_loss": agent.loss.state_dict(),
-            "optim_actor": agent.optim_actor.state_dict(),
-            "optim_critic": agent.optim_critic.state_dict(),
-            "optim_alpha": agent.optim_alpha.state_dict(),
-            "num_updates": agent.num_updates,
-            "aim_loss": self.aim_loss.state_dict(),
-            "aim_optim": self.aim_optim.state_dict(),
-            "replay": _buffer_state(self.replay),
-            "walk_buffer": None if self.walk_buffer is None else _buffer_state(self.walk_buffer),
-            "aim_buffer": _buffer_state(self.aim_buffer),
-            "curriculum": self.curriculum.state_dict(),
-            "goal_transform": {"goals": self.goal_transform.goals.clone(), "anchors": self.goal_transform.anchors,
-                               "generator": self.goal_transform.generator.get_state()},
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-                    "env": _env_rng(self.env).bit_generator.state,
-                    "eval_env": _env_rng(self.eval_env).bit_generator.state},
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        agent = self.agent
-        agent.loss.load_state_dict(state["sac_loss"])
-        agent.optim_actor.load_state_dict(state["optim_actor"])
-        agent.optim_critic.load_state_dict(state["optim_critic"])
-        agent.optim_alpha.load_state_dict(state["optim_alpha"])
-        agent.num_updates = state["num_updates"]
-        self.aim_loss.load_state_dict(state["aim_loss"])
-        self.aim_optim.load_state_dict(state["aim_optim"])
-        _load_buffer_state(self.replay, state["replay"])
-        if self.walk_buffer is not None:
-            _load_buffer_state(self.walk_buffer, state["walk_buffer"])
-        _load_buffer_state(self.aim_buffer, state["aim_buffer"])
-        self.curriculum.load_state_dict(state["curriculum"])
-        self.goal_transform.set_goals(state["goal_transform"]["goals"], state["goal_transform"].get("anchors"))
-        self.goal_transform.generator.set_state(state["goal_transform"]["generator"])
-        rng = state["rng"]
-        torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["python"])
-        _env_rng(self.env).bit_generator.state = rng["env"]
-        _env_rng(self.eval_env).bit_generator.state = rng["eval_env"]
-
-
-def _env_rng(env) -> np.random.Generator:
-    """The numpy generator of the point-maze simulator behind a TorchRL env."""
-    return env.base_env._env.np_random
-
-
-def _buffer_state(buffer) -> dict:
-    """The filled part of a replay buffer's storage, by position, and its write cursor."""
-    n = len(buffer)
-    return {"data": buffer.storage[:n].clone() if n else None, "cursor": int(buffer._writer._cursor)}
-
-
-def _load_buffer_state(buffer, state: dict) -> None:
-    # Extending an empty buffer with the rows in position order puts every row back at its
-    # position; the cursor then says where the next write goes (it differs once wrapped).
-    if state["data"] is not None:
-        buffer.extend(state["data"])
-    buffer._writer._cursor = state["cursor"]
-
-
-def has_checkpoint(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a checkpoint that :func:`train` could resume from."""
-    return any((Path(run_dir) / name).exists() for name in CHECKPOINTS)
-
-
-def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> dict:
-    """The newest readable checkpoint of a run: ``checkpoint.pt``, else (reported with a
-    warning) ``checkpoint.prev.pt``.
-
-    Args:
-        run_dir: the run directory.
-        cfg: when given, must equal the run's config except ``total_steps``.
-
-    Raises:
-        CheckpointError: no readable checkpoint, or one of another format or config.
-    """
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise CheckpointError(f"{run_dir} holds no run to resume (no config.json); start it without --resume")
-    errors = []
-    for name in CHECKPOINTS:
-        try:
-            state = load_checkpoint(run_dir / name)
-        except CheckpointError as err:
-            errors.append(str(err))
-            continue
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"{run_dir / name} has format {state.get('format')!r}, this pidcrl resumes "
-                                  f"{CHECKPOINT_FORMAT!r}; start the run again with --overwrite")
-        if errors:
-            warnings.warn(f"{run_dir / 'checkpoint.pt'} is unreadable (probably truncated); resuming from {name} "
-                          f"(step {state['step']}) instead", stacklevel=2)
-        if cfg is not None:
-            _check_same_run(state["config"], cfg.to_dict(), run_dir)
-        return state
-    raise CheckpointError(" and ".join(errors) + f"; nothing to resume in {run_dir}: start it again with --overwrite")
-
-
-def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
-    # through JSON, so tuples and lists (a config read back from config.json) compare equal
-    # a key the run's config lacks (added to pidcrl after it started) counts at its default
-    saved = TrainConfig.from_dict(saved).to_dict()
-    saved, given = json.loads(json.dumps(saved)), json.loads(json.dumps(given))
-    saved.pop("total_steps"), given.pop("total_steps")
-    if saved != given:
-        diff = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
-        raise ConfigError(f"--resume with a config that differs from the run's in {run_dir} ({', '.join(diff)}); "
-                          "resume without changing settings (only the step budget may change)")
-
-
-def _truncate_after(run_dir: Path, step: int) -> None:
-    """Drops the rows written after the checkpoint at ``step`` from the run's CSV files."""
-    paths = [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]
-    for path in paths:
-        if not path.is_file():
-            continue
-        lines = path.read_text().splitlines(keepends=True)
-        kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
-        if len(kept) != len(lines):
-            path.write_text("".join(kept))
 
 
 def _check_finite(metrics: dict, run_dir: Path, step: int) -> None:
@@ -522,14 +286,3 @@ def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig, run_dir: Path,
         aim_optim.step()
     if batches:
         aim_loss.update_reward_normalisation(torch.cat(batches))
-
-
-def _save(run_dir: Path, cfg: TrainConfig, parts: _RunParts, step: int, counters: dict) -> None:
-    """The whole run state to ``checkpoint.pt``, written atomically; the previous one is kept as
-    ``checkpoint.prev.pt`` (the fallback if the newest is ever unreadable)."""
-    path = run_dir / CHECKPOINTS[0]
-    state = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "step": step, "counters": dict(counters),
-             **parts.state_dict()}
-    if path.exists():
-        os.replace(path, run_dir / CHECKPOINTS[1])
-    save_checkpoint(path, state)

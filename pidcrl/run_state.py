@@ -1,0 +1,210 @@
+"""A training run's directory and its whole state: the run directory's files, the checkpoint
+that holds every stateful part (networks, optimisers, buffers, curriculum, every random
+generator) and the resume that continues from it bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
+
+from pidcrl.agent import SACAgent
+from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pidcrl.config import ConfigError, TrainConfig
+from pidcrl.curricula import Curriculum
+from pidcrl.objectives import AIMLoss
+from pidcrl.transforms import CurriculumGoal
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
+           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run"]
+
+CHECKPOINT_FORMAT = "pidcrl-agent-2"
+CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
+CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
+EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
+
+
+def check_run_dir(run_dir: Path, *, overwrite: bool) -> None:
+    if (run_dir / "config.json").exists() and not overwrite:
+        raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
+                          "continue it or --overwrite to replace it")
+
+
+def prepare_run_dir(run_dir: str | Path, cfg: TrainConfig, *, overwrite: bool = False) -> Path:
+    """Creates ``run_dir`` and writes ``config.json``.
+
+    Raises:
+        ConfigError: when ``run_dir`` already holds a run (pass ``overwrite=True`` to replace it).
+    """
+    run_dir = Path(run_dir)
+    check_run_dir(run_dir, overwrite=overwrite)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        for name in ("eval.csv", "curriculum.csv", *CHECKPOINTS, "summary.json", "success.png", "curriculum.png"):
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "dataset", ignore_errors=True)
+        shutil.rmtree(run_dir / "logs", ignore_errors=True)
+    cfg.save(run_dir / "config.json")
+    return run_dir
+
+
+@dataclass
+class RunParts:
+    """The stateful pieces of a run, saved and restored together."""
+
+    agent: SACAgent
+    aim_loss: AIMLoss
+    aim_optim: torch.optim.Optimizer
+    replay: ReplayBuffer
+    walk_buffer: ReplayBuffer | None
+    aim_buffer: ReplayBuffer
+    curriculum: Curriculum
+    goal_transform: CurriculumGoal
+    env: EnvBase
+    eval_env: EnvBase
+
+    def state_dict(self) -> dict:
+        agent = self.agent
+        return {
+            "sac_loss": agent.loss.state_dict(),
+            "optim_actor": agent.optim_actor.state_dict(),
+            "optim_critic": agent.optim_critic.state_dict(),
+            "optim_alpha": agent.optim_alpha.state_dict(),
+            "num_updates": agent.num_updates,
+            "aim_loss": self.aim_loss.state_dict(),
+            "aim_optim": self.aim_optim.state_dict(),
+            "replay": _buffer_state(self.replay),
+            "walk_buffer": None if self.walk_buffer is None else _buffer_state(self.walk_buffer),
+            "aim_buffer": _buffer_state(self.aim_buffer),
+            "curriculum": self.curriculum.state_dict(),
+            "goal_transform": {"goals": self.goal_transform.goals.clone(), "anchors": self.goal_transform.anchors,
+                               "generator": self.goal_transform.generator.get_state()},
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+                    "env": _env_rng(self.env).bit_generator.state,
+                    "eval_env": _env_rng(self.eval_env).bit_generator.state},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        agent = self.agent
+        agent.loss.load_state_dict(state["sac_loss"])
+        agent.optim_actor.load_state_dict(state["optim_actor"])
+        agent.optim_critic.load_state_dict(state["optim_critic"])
+        agent.optim_alpha.load_state_dict(state["optim_alpha"])
+        agent.num_updates = state["num_updates"]
+        self.aim_loss.load_state_dict(state["aim_loss"])
+        self.aim_optim.load_state_dict(state["aim_optim"])
+        _load_buffer_state(self.replay, state["replay"])
+        if self.walk_buffer is not None:
+            _load_buffer_state(self.walk_buffer, state["walk_buffer"])
+        _load_buffer_state(self.aim_buffer, state["aim_buffer"])
+        self.curriculum.load_state_dict(state["curriculum"])
+        self.goal_transform.set_goals(state["goal_transform"]["goals"], state["goal_transform"].get("anchors"))
+        self.goal_transform.generator.set_state(state["goal_transform"]["generator"])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        _env_rng(self.env).bit_generator.state = rng["env"]
+        _env_rng(self.eval_env).bit_generator.state = rng["eval_env"]
+
+
+def _env_rng(env) -> np.random.Generator:
+    """The numpy generator of the point-maze simulator behind a TorchRL env."""
+    return env.base_env._env.np_random
+
+
+def _buffer_state(buffer) -> dict:
+    """The filled part of a replay buffer's storage, by position, and its write cursor."""
+    n = len(buffer)
+    return {"data": buffer.storage[:n].clone() if n else None, "cursor": int(buffer._writer._cursor)}
+
+
+def _load_buffer_state(buffer, state: dict) -> None:
+    # Extending an empty buffer with the rows in position order puts every row back at its
+    # position; the cursor then says where the next write goes (it differs once wrapped).
+    if state["data"] is not None:
+        buffer.extend(state["data"])
+    buffer._writer._cursor = state["cursor"]
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint that :func:`train` could resume from."""
+    return any((Path(run_dir) / name).exists() for name in CHECKPOINTS)
+
+
+def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> dict:
+    """The newest readable checkpoint of a run: ``checkpoint.pt``, else (reported with a
+    warning) ``checkpoint.prev.pt``.
+
+    Args:
+        run_dir: the run directory.
+        cfg: when given, must equal the run's config except ``total_steps``.
+
+    Raises:
+        CheckpointError: no readable checkpoint, or one of another format or config.
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise CheckpointError(f"{run_dir} holds no run to resume (no config.json); start it without --resume")
+    errors = []
+    for name in CHECKPOINTS:
+        try:
+            state = load_checkpoint(run_dir / name)
+        except CheckpointError as err:
+            errors.append(str(err))
+            continue
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"{run_dir / name} has format {state.get('format')!r}, this pidcrl resumes "
+                                  f"{CHECKPOINT_FORMAT!r}; start the run again with --overwrite")
+        if errors:
+            warnings.warn(f"{run_dir / 'checkpoint.pt'} is unreadable (probably truncated); resuming from {name} "
+                          f"(step {state['step']}) instead", stacklevel=2)
+        if cfg is not None:
+            _check_same_run(state["config"], cfg.to_dict(), run_dir)
+        return state
+    raise CheckpointError(" and ".join(errors) + f"; nothing to resume in {run_dir}: start it again with --overwrite")
+
+
+def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
+    # through JSON, so tuples and lists (a config read back from config.json) compare equal
+    # a key the run's config lacks (added to pidcrl after it started) counts at its default
+    saved = TrainConfig.from_dict(saved).to_dict()
+    saved, given = json.loads(json.dumps(saved)), json.loads(json.dumps(given))
+    saved.pop("total_steps"), given.pop("total_steps")
+    if saved != given:
+        diff = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
+        raise ConfigError(f"--resume with a config that differs from the run's in {run_dir} ({', '.join(diff)}); "
+                          "resume without changing settings (only the step budget may change)")
+
+
+def truncate_after(run_dir: Path, step: int) -> None:
+    """Drops the rows written after the checkpoint at ``step`` from the run's CSV files."""
+    paths = [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]
+    for path in paths:
+        if not path.is_file():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
+        if len(kept) != len(lines):
+            path.write_text("".join(kept))
+
+
+def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:
+    """The whole run state to ``checkpoint.pt``, written atomically; the previous one is kept as
+    ``checkpoint.prev.pt`` (the fallback if the newest is ever unreadable)."""
+    path = run_dir / CHECKPOINTS[0]
+    state = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "step": step, "counters": dict(counters),
+             **parts.state_dict()}
+    if path.exists():
+        os.replace(path, run_dir / CHECKPOINTS[1])
+    save_checkpoint(path, state)
