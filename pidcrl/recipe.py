@@ -37,7 +37,7 @@ class Recipe:
     """One maze's pipeline.
 
     Attributes:
-        agent: the RL settings every phase shares (maze, budget, SAC, AIM, ...).
+        rl: the RL settings every phase shares (maze, budget, SAC, AIM, ...).
         palette: the Palette settings.
         teacher_seed: seed of the recording teacher run.
         palette_until_teacher_success: train Palette on the teacher's episodes up to its first
@@ -46,18 +46,18 @@ class Recipe:
             in those episodes; after it, the recording is of a solved task.
     """
 
-    agent: TrainConfig
+    rl: TrainConfig
     palette: PaletteConfig = field(default_factory=PaletteConfig)
     teacher_seed: int = 0
     palette_until_teacher_success: bool = False
 
     @property
     def maze(self) -> str:
-        return self.agent.maze
+        return self.rl.maze
 
     def train_config(self, curriculum: str, *, seed: int, overrides: Sequence[str] = (), record: bool = False,
                      checkpoint: str = "") -> TrainConfig:
-        cfg = TrainConfig.from_dict(self.agent.to_dict())
+        cfg = TrainConfig.from_dict(self.rl.to_dict())
         cfg.curriculum, cfg.seed, cfg.record = curriculum, seed, record
         if checkpoint:
             cfg.pidcrl.checkpoint = checkpoint
@@ -153,7 +153,7 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
     parser = _parser(description)
     args = parser.parse_args(argv)
     root = args.out or Path("runs") / recipe.maze
-    seeds = args.seed or [recipe.agent.seed]
+    seeds = args.seed or [recipe.rl.seed]
     try:
         if args.phase == "teacher":
             return _rl_phase(recipe, args, root, "outpace", "teacher", seeds=args.seed or [recipe.teacher_seed],

@@ -23,7 +23,7 @@ from pidcrl.recipe import Recipe, run_recipe
 # every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
 # 1.0 compare with its curves and Table I.
 RECIPE = Recipe(
-    agent=TrainConfig(maze="PointNMaze", total_steps=300_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0),
+    rl=TrainConfig(maze="PointNMaze", total_steps=300_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0),
                       pidcrl=PIDCRLConfig(selector="average")),
     palette=PaletteConfig(resolution=32, steps=3000),
     # the teacher converges long before this budget ends: Palette learns the curriculum from the

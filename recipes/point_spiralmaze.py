@@ -23,7 +23,7 @@ from pidcrl.recipe import Recipe, run_recipe
 # every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
 # 1.0 compare with its curves and Table I.
 RECIPE = Recipe(
-    agent=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=1000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
+    rl=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=1000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
                       pidcrl=PIDCRLConfig(selector="q")),
     palette=PaletteConfig(resolution=32, steps=3000),
     # the teacher converges long before this budget ends: Palette learns the curriculum from the

@@ -303,7 +303,7 @@ def test_recipe_trains_palette_until_the_teacher_first_succeeds(tmp_path, monkey
     line_dataset(teacher / "dataset")
     seen = []
     monkeypatch.setattr(palette_train, "train_palette", lambda cfg, data, out, **kw: seen.append(cfg.max_step) or out)
-    recipe = Recipe(agent=TrainConfig(), palette=tiny_config(), palette_until_teacher_success=True)
+    recipe = Recipe(rl=TrainConfig(), palette=tiny_config(), palette_until_teacher_success=True)
     for rows, expected in ((["1000,0.5", "2000,1.0", "3000,1.0"], 2000), (["1000,0.5"], 0)):
         (teacher / "eval.csv").write_text("step,success_rate\n" + "\n".join(rows) + "\n")
         run_recipe(recipe, ["palette", "--out", str(tmp_path / "root"), "--no-progress"])
