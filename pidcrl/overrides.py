@@ -139,8 +139,10 @@ def _parse_value(text: str, current: Any) -> Any:
     return text
 
 
-def apply_overrides(cfg, overrides: Sequence[str]) -> TrainConfig:
-    """Applies ``"key=value"`` overrides (``"agent.batch_size=128"``, ``"agent.hidden=512,512,512"``).
+def apply_overrides(cfg, overrides: Sequence[str]):
+    """Applies ``"key=value"`` overrides (``"agent.batch_size=128"``, ``"agent.hidden=512,512,512"``)
+    to any config dataclass, in place, and returns it. A nested section whose class has a
+    ``preset(name)`` classmethod may be set by name (``mask=path``: :class:`~pidcrl.palette.MaskConfig`).
 
     Raises:
         ConfigError: for a malformed override, an unknown key (suggesting the closest) or a

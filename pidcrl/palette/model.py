@@ -288,7 +288,6 @@ class Palette:
 
     def masks(self, heatmaps: Tensor, *, k: int, generator: torch.Generator, goals: Tensor | None = None) -> Tensor:
         """``k`` masks per heatmap ``[B, 3, H, W]`` -> bool ``[B, k, 1, H, W]`` (the config's settings)."""
-        m = self.config.mask
         return make_masks(heatmaps, self.geometry, generator=generator, k=k, goals=goals,
                           goal_size=self.config.marker_size, **self.config.mask.kwargs())
 
