@@ -20,7 +20,6 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.transforms import Compose
 
 from pidcrl.curricula.base import AgentNetworks, Curriculum
 from pidcrl.mazes import MazeSpec
@@ -118,7 +117,6 @@ class PIDCRL(Curriculum):
                                          footprint=palette.config.footprint)
         self.inpainting = PaletteInpainting(palette, spec=spec, k=cfg.k, sampling=sampling, seed=seed)
         self.selector = None  # built on the first call, from the agent's networks
-        self.pipeline: Compose | None = None
         self.batches = 0
         self.calls = 0
         self.candidates = 0
@@ -141,7 +139,6 @@ class PIDCRL(Curriculum):
         self.selector = make_selector(cfg.selector, networks, temperature=cfg.temperature, q_weight=cfg.q_weight,
                                       aim_weight=cfg.aim_weight, spec=self.spec, project_to_free=cfg.project_to_free,
                                       seed=int(torch.randint(2**31, (1,), generator=self.generator)))
-        self.pipeline = Compose(self.inpainting, self.selector)
         if self._selector_state is not None:
             self.selector.generator.set_state(self._selector_state[0])
             self.selector.fallbacks = self._selector_state[1]
@@ -165,7 +162,7 @@ class PIDCRL(Curriculum):
         """Runs the transform chain on finished episodes ``[B, T]`` (from ``prepared``, the
         :meth:`candidates_of` them, when given); returns the ``[B]`` TensorDict with the heatmaps,
         candidates, validity, selection and the chosen ``curriculum_goal``."""
-        if self.pipeline is None:
+        if self.selector is None:
             self._build(networks)
         return self.selector(prepared if prepared is not None else self.candidates_of(episodes))
 
