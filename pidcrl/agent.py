@@ -216,9 +216,17 @@ class SACAgent:
         return {k: losses[k].detach() for k in ("loss_qvalue", "loss_actor", "alpha", "entropy")}
 
 
-def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None) -> SACAgent:
-    """Builds actor, twin Q, ``SACLoss``, soft target updates and optimisers for a maze env."""
+def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None, *, device=None) -> SACAgent:
+    """Builds actor, twin Q, ``SACLoss``, soft target updates and optimisers for a maze env.
+
+    ``device`` (default: the CPU) holds the networks, the loss and the optimisers' state. The
+    fast update path is CPU-only: elsewhere the agent takes torchrl's ``SACLoss`` path (the same
+    update; fused Adam either way) and says so once.
+    """
     cfg = (config or SACConfig()).validate()
+    device = torch.device("cpu" if device is None else device)
+    if device.type != "cpu" and cfg.update == "fast":
+        _notice_plain_off_cpu(str(device), cfg.bf16)
     act_dim = env.action_spec.shape[-1]
     obs_s, goal_s = observation_scaler(spec), position_scaler(spec)
     actor_net = _ActorNet(
@@ -238,6 +246,7 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         hidden=cfg.hidden,
     )
     qvalue = ValueOperator(q_net, in_keys=["observation", "desired_goal", "action"])
+    actor.to(device), qvalue.to(device)  # SACLoss puts its own tensors where the networks are
     loss = SACLoss(
         actor,
         qvalue,
@@ -263,9 +272,9 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         optim_alpha=torch.optim.Adam([loss.log_alpha], lr=cfg.alpha_lr),
         config=cfg,
     )
-    if cfg.bf16 and not cpu_has_bf16():
+    if cfg.bf16 and device.type == "cpu" and not cpu_has_bf16():
         _warn_emulated_bf16()
-    if cfg.update == "fast":
+    if cfg.update == "fast" and device.type == "cpu":
         agent.fast = FastSACUpdate(
             loss, optim_actor=agent.optim_actor, optim_critic=agent.optim_critic, optim_alpha=agent.optim_alpha,
             target_updater=target_updater, alpha_update=cfg.alpha_update, alpha_lr=cfg.alpha_lr,
@@ -273,6 +282,14 @@ def make_sac_agent(env: EnvBase, spec: MazeSpec, config: SACConfig | None = None
         )
         agent.policy = FastActor(loss)
     return agent
+
+
+@functools.cache
+def _notice_plain_off_cpu(device: str, bf16: bool) -> None:
+    """Once per process and device: the fast path is not used off the CPU."""
+    warnings.warn(f"agent.update=fast runs on the CPU only: on {device} the agent takes torchrl's SACLoss path (the "
+                  "same update)" + (", in fp32 (agent.bf16 is a fast-path option)" if bf16 else "")
+                  + "; set agent.update=plain to silence this", RuntimeWarning, stacklevel=3)
 
 
 @functools.cache
@@ -317,12 +334,13 @@ class _HERReplayBuffer(HERReplayBuffer):
 
 
 def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None,
-                           strategy: str = "future") -> HERReplayBuffer:
+                           strategy: str = "future", device=None) -> HERReplayBuffer:
     """A 1-D ``HERReplayBuffer`` relabelling with the next achieved goals ("future" by default).
 
     Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch) and
     sample with an explicit size (``rb.sample(n)``, or :func:`pidcrl.train.sample_batches`).
-    ``capacity`` defaults to the SAC config's buffer size.
+    ``capacity`` defaults to the SAC config's buffer size. ``device``: where the storage lives
+    (and so where sampling and relabelling run); an extend from the CPU moves the batch once.
     """
     cfg = config or SACConfig()
     return _HERReplayBuffer(
@@ -330,20 +348,25 @@ def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, c
         her_ratio=cfg.her_ratio,
         strategy=strategy,
         achieved_goal_key=("next", "achieved_goal"),
-        storage=LazyTensorStorage(capacity or cfg.buffer_size),
+        storage=LazyTensorStorage(capacity or cfg.buffer_size, device="cpu" if device is None else device),
     )
 
 
-def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACConfig | None = None
+def make_aim(spec: MazeSpec, config: AIMConfig | None = None, sac_config: SACConfig | None = None, *, device=None
              ) -> tuple[AIMLoss, torch.optim.Optimizer, HERReplayBuffer]:
     """The AIM loss (with its potential), its optimiser and a HER buffer of recent transitions.
 
     AIM is trained on relabelled goals too (``config.her_strategy``), so that the reward it
-    gives SAC's relabelled batches comes from goals it has seen.
+    gives SAC's relabelled batches comes from goals it has seen. ``device``: where the potential
+    and its buffer live (default: the CPU).
     """
     cfg = (config or AIMConfig()).validate()
-    loss = AIMLoss(make_aim_potential(spec, hidden=cfg.hidden), penalty_coef=cfg.penalty_coef, margin=cfg.margin,
+    device = torch.device("cpu" if device is None else device)
+    potential = make_aim_potential(spec, hidden=cfg.hidden).to(device)
+    loss = AIMLoss(potential, penalty_coef=cfg.penalty_coef, margin=cfg.margin,
                    success_bonus=cfg.success_bonus, success_threshold=spec.distance_threshold)
+    loss.to(device)  # its reward-normalisation buffers
     optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
-    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, strategy=cfg.her_strategy)
+    buffer = make_her_replay_buffer(spec, sac_config, capacity=cfg.buffer_size, strategy=cfg.her_strategy,
+                                    device=device)
     return loss, optim, buffer

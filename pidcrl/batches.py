@@ -32,7 +32,7 @@ def sample_batches(buffer, n: int, batch_size: int, *, prepare=None, walk_buffer
     big = buffer.sample(n * batch_size - k)
     if k:
         big = torch.cat([big, walk_buffer.sample(k)])
-    big = big[torch.randperm(len(big))]
+    big = big[torch.randperm(len(big), device=big.device)]
     if prepare is not None:
         big = prepare(big)
     return big.split(batch_size)

@@ -82,6 +82,32 @@ def _palette(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from pidcrl.sweep import LocalPool, RayPool, load_grid, make_sweep_jobs, run_sweep
+
+    grid = load_grid(args.grid) if args.grid else {"mazes": [], "methods": {}, "seeds": [], "overrides": []}
+    grid["mazes"] += args.maze
+    grid["methods"].update({name: [f"curriculum={name}"] for name in args.method})
+    grid["seeds"] += args.seed
+    grid["overrides"] += ["num_threads=1"] if not any(o.startswith("num_threads=") for o in grid["overrides"] +
+                                                      args.overrides) else []
+    grid["overrides"] += args.overrides + ([f"total_steps={args.steps}"] if args.steps is not None else [])
+    jobs = make_sweep_jobs(out=args.out, **grid)
+    if args.ray is not None:
+        executor = RayPool(address=args.ray or None, cpus_per_job=args.cpus_per_job, gpus_per_job=args.gpus_per_job,
+                           retries=args.retries)
+    else:
+        executor = LocalPool(workers=args.workers, retries=args.retries)
+    result = run_sweep(jobs, executor=executor, report=not args.no_report, progress=not args.no_progress)
+    print(f"sweep: {len(result.ran)} ran, {len(result.skipped)} already finished, {len(result.failed)} failed"
+          + (f", {sum(result.retried.values())} restarts after a worker died" if result.retried else ""))
+    for name, why in result.failed.items():
+        print(f"  failed {name}: {why} (its log: {args.out / name}.log)", file=sys.stderr)
+    for path in result.reports:
+        print(f"wrote {path}")
+    return 1 if result.failed else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``pidcrl`` console script."""
     parser = argparse.ArgumentParser(prog="pidcrl", description="Palette inpainting diffusion curriculum RL")
@@ -109,6 +135,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                           "'PIDCRL (reference)=docs/results/reference/nmaze__mean__*.csv' (repeatable)")
     p_report.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL_A", "LABEL_B"),
                           help="rank-test two labels' steps to success 1.0 (Mann-Whitney U; repeatable)")
+
+    p_sweep = sub.add_parser("sweep", help="a grid of maze x method x seed runs over worker processes (or Ray)",
+                             description="Each job is an ordinary run directory <out>/<maze>/<method>/seed<n>: "
+                             "a finished one is skipped, an interrupted one resumed; the sweep ends with a report "
+                             "per maze.")
+    p_sweep.add_argument("--grid", type=Path, help="TOML file with mazes, methods (label -> overrides), seeds, "
+                         "steps, set (see pidcrl.sweep); --maze/--method/--seed/--steps/--set extend it")
+    p_sweep.add_argument("--maze", nargs="+", default=[], help="maze names")
+    p_sweep.add_argument("--method", nargs="+", default=[], help="curriculum names (each its own method)")
+    p_sweep.add_argument("--seed", type=int, nargs="+", default=[], help="seeds")
+    p_sweep.add_argument("--steps", type=int, help="environment steps of every job (total_steps)")
+    p_sweep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                         help="override a config key of every job (repeatable)")
+    p_sweep.add_argument("--out", type=Path, default=Path("runs/sweep"), help="root folder (default %(default)s)")
+    p_sweep.add_argument("--workers", type=int, help="local worker processes (default: the number of cores)")
+    p_sweep.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                         help="run on Ray instead of the local pool: a local Ray, or the cluster at ADDRESS "
+                         "(e.g. auto, ray://head:10001); needs pip install 'pidcrl[ray]'")
+    p_sweep.add_argument("--cpus-per-job", type=float, default=1, help="Ray: CPUs each job requests")
+    p_sweep.add_argument("--gpus-per-job", type=float, default=0, help="Ray: GPUs each job requests")
+    p_sweep.add_argument("--retries", type=int, default=2, help="restarts of a job whose worker died")
+    p_sweep.add_argument("--no-report", action="store_true", help="skip the report per maze")
+    p_sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
@@ -146,6 +195,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return out
 
             print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare])}")
+        elif args.command == "sweep":
+            return _sweep(args)
         elif args.command == "train":
             _run(TrainConfig(maze=args.maze), args)
         elif args.command == "mazes":

@@ -12,6 +12,7 @@ from typing import Any
 from pidcrl.agent import AIMConfig, SACConfig
 from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
 from pidcrl.curricula.pidcrl import shipped_checkpoint
+from pidcrl.hardware import check_device
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, Range, apply_overrides, check_numbers, config_from_dict
 from pidcrl.palette.model import PaletteCheckpointError
@@ -49,6 +50,10 @@ class TrainConfig:
         record: record every training episode to ``<run_dir>/dataset`` (the teacher's dataset).
         stop_after_solved: end the run after this many consecutive evaluations at success 1.0
             (0: run the whole budget); the summary says why the run ended.
+        device: where the networks, the replay buffers (their sampling and HER relabelling), AIM
+            and Palette run: ``auto`` (CUDA when torch sees a GPU, else the CPU), ``cpu``,
+            ``cuda`` or ``cuda:N``. The envs stay on the CPU; a collected batch moves once.
+            ``agent.update=fast`` is CPU-only (on CUDA the agent takes torchrl's ``SACLoss`` path).
         overlap_curriculum: run the curriculum's network-free work (PIDCRL: heatmaps, inpainting,
             marker recovery) on a thread of its own while the learner updates, each on one core;
             the selection runs after the join, so a selector that reads the critic or AIM sees
@@ -78,6 +83,7 @@ class TrainConfig:
     record: bool = False
     stop_after_solved: int = 0
     overlap_curriculum: bool = False
+    device: str = "auto"
     agent: SACConfig = field(default_factory=SACConfig)
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
@@ -93,6 +99,7 @@ class TrainConfig:
                       eval_episodes=AT_LEAST_ONE, checkpoint_every=NON_NEGATIVE, num_threads=AT_LEAST_ONE,
                       random_walk=NON_NEGATIVE, random_walk_every=AT_LEAST_ONE, stop_after_solved=NON_NEGATIVE,
                       random_walk_buffer=Range(0, 1, open_high=True))
+        check_device(self.device)
         if self.random_walk_anchor not in ("agent", "candidates"):
             raise ConfigError(f"random_walk_anchor must be 'agent' or 'candidates', got {self.random_walk_anchor!r}")
         if self.logger not in ("csv", "tensorboard"):

@@ -4,10 +4,24 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 __all__ = ["evaluate", "first_episode_mask"]
+
+
+class _OnDevice(TensorDictModuleBase):
+    """``policy`` run on ``device`` for an env on ``env_device``: inputs there, outputs back."""
+
+    def __init__(self, policy, device: torch.device, env_device):
+        super().__init__()
+        self.policy, self.device, self.env_device = policy, device, env_device
+        self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.policy(tensordict.select(*self.in_keys).to(self.device))
+        return tensordict.update(out.select(*self.out_keys).to(self.env_device))
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
@@ -17,14 +31,17 @@ def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, policy, *, max_steps: int) -> dict[str, float]:
+def evaluate(env: EnvBase, policy, *, max_steps: int, policy_device=None) -> dict[str, float]:
     """Runs one deterministic episode in every copy of ``env`` (built with
-    ``continuing_task=False``, so reaching the goal ends the episode).
+    ``continuing_task=False``, so reaching the goal ends the episode). With ``policy_device``
+    other than the env's, each step's inputs move there and the actions back.
 
     Returns:
         ``success_rate`` (fraction of copies that reached the goal), ``final_distance``
         (mean distance to the goal at each episode's end) and ``episode_length``.
     """
+    if policy_device is not None and torch.device(policy_device) != torch.device(env.device or "cpu"):
+        policy = _OnDevice(policy, torch.device(policy_device), env.device)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td: TensorDictBase = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True)
     nxt = td["next"]

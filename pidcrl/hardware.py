@@ -7,7 +7,8 @@ import os
 import platform
 from pathlib import Path
 
-__all__ = ["cpu_model", "cpu_has_bf16", "describe"]
+__all__ = ["cpu_model", "cpu_has_bf16", "describe", "resolve_device", "check_device", "bf16_native",
+           "autocast_bf16"]
 
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
@@ -34,6 +35,63 @@ def cpu_has_bf16() -> bool:
     elsewhere bf16 autocast is emulated and slower than fp32."""
     flags = set(_cpuinfo().split())
     return any(f in flags for f in _BF16_FLAGS)
+
+
+def check_device(name: str, key: str = "device") -> None:
+    """Checks a device setting (``auto``, ``cpu``, ``cuda`` or ``cuda:N``) without needing the
+    device; raises :class:`pidcrl.overrides.ConfigError` naming the fix."""
+    from pidcrl.overrides import ConfigError
+
+    base, _, index = str(name).partition(":")
+    if base not in ("auto", "cpu", "cuda") or (index and (base != "cuda" or not index.isdigit())):
+        raise ConfigError(f"{key} must be auto, cpu, cuda or cuda:N, got {name!r}; set {key}=auto")
+
+
+def resolve_device(name: str, key: str = "device"):
+    """The ``torch.device`` of a device setting: ``auto`` is CUDA when torch sees a GPU, else the
+    CPU. Asking for CUDA where there is none is refused with the fix.
+
+    Raises:
+        ConfigError: a bad name, or ``cuda`` on a machine (or torch build) without CUDA.
+    """
+    import torch
+
+    from pidcrl.overrides import ConfigError
+
+    check_device(name, key)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{key}={name} but torch sees no GPU (torch {torch.__version__}"
+                              f"{', a CPU build' if torch.version.cuda is None else ''}); set {key}=cpu or auto")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"{key}={name} but torch sees {torch.cuda.device_count()} GPU(s); set {key}=cuda:0")
+    return device
+
+
+def bf16_native(device) -> bool:
+    """Whether ``device`` computes bf16 natively: the CPU's AMX/AVX512-BF16 flags, or the GPU's
+    own support (``torch.cuda.is_bf16_supported``)."""
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return cpu_has_bf16()
+
+
+def autocast_bf16(device, enabled: bool = True):
+    """bf16 autocast on ``device``'s own type (``torch.autocast("cpu" | "cuda")``), or a no-op
+    context when not ``enabled``."""
+    import contextlib
+
+    import torch
+
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
 def describe() -> str:

@@ -91,7 +91,9 @@ class RunParts:
                                "generator": self.goal_transform.generator.get_state()},
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
                     "env": _env_rng(self.env).bit_generator.state,
-                    "eval_env": _env_rng(self.eval_env).bit_generator.state},
+                    "eval_env": _env_rng(self.eval_env).bit_generator.state,
+                    # the GPUs' default generators (SAC's sampling noise on a CUDA device)
+                    **({"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {})},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -116,6 +118,8 @@ class RunParts:
         random.setstate(rng["python"])
         _env_rng(self.env).bit_generator.state = rng["env"]
         _env_rng(self.eval_env).bit_generator.state = rng["eval_env"]
+        if "cuda" in rng and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
 
 
 def _env_rng(env) -> np.random.Generator:

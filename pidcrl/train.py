@@ -30,6 +30,7 @@ from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
+from pidcrl.hardware import resolve_device
 from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
 from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, check_run_dir, has_checkpoint,
@@ -80,6 +81,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         state = None
         check_run_dir(run_dir, overwrite=overwrite)
     spec = get_maze(cfg.maze)
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -90,12 +92,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
 
     env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
     eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
-    agent = make_sac_agent(env, spec, cfg.agent)
-    aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
-    replay = make_her_replay_buffer(spec, cfg.agent)
-    walk_buffer = make_her_replay_buffer(spec, cfg.agent) if cfg.random_walk_buffer > 0 else None
+    # networks, buffers, AIM and Palette on `device`; the envs on the CPU
+    agent = make_sac_agent(env, spec, cfg.agent, device=device)
+    aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent, device=device)
+    replay = make_her_replay_buffer(spec, cfg.agent, device=device)
+    walk_buffer = make_her_replay_buffer(spec, cfg.agent, device=device) if cfg.random_walk_buffer > 0 else None
     # each curriculum takes its own section of the config (CURRICULA), by name
-    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed,
+    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, device=device,
                                  **{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
                                     if dataclasses.is_dataclass(getattr(cfg, f.name))})
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
@@ -119,6 +122,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         init_random_frames=max(cfg.agent.init_random_frames - collected, 0),
         reset_at_each_iter=True,
         auto_register_policy_transforms=False,
+        # the policy acts where it lives; the batch comes back to the CPU, where the curriculum
+        # reads it, and moves to the buffers' device once, in extend
+        **({} if device.type == "cpu" else {"policy_device": device, "env_device": "cpu", "storing_device": "cpu"}),
     )
 
     # Everything is built: only now does the run write its files.
@@ -214,7 +220,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
 
         while collected >= counters["next_eval"]:
             t0 = time.perf_counter()
-            result = evaluate(eval_env, agent.policy, max_steps=spec.horizon)
+            result = evaluate(eval_env, agent.policy, max_steps=spec.horizon, policy_device=device)
             counters["eval_time"] += time.perf_counter() - t0
             counters["last_success"] = result["success_rate"]
             counters["solved_streak"] = counters["solved_streak"] + 1 if result["success_rate"] >= 1.0 else 0

@@ -1,5 +1,7 @@
 """Goal curricula behind one interface: none, the teacher (OUTPACE) and PIDCRL."""
 
+import inspect
+
 from pidcrl.curricula.base import AgentNetworks, Curriculum, NoCurriculum, episode_positions
 from pidcrl.curricula.outpace import OUTPACE, KernelGoalClassifier, OutpaceConfig, candidate_states
 
@@ -27,12 +29,17 @@ register_curriculum("outpace", OUTPACE, config="outpace")
 register_curriculum("pidcrl", PIDCRL, config="pidcrl")
 
 
-def make_curriculum(name: str, spec, *, seed: int = 0, **settings) -> Curriculum:
+def make_curriculum(name: str, spec, *, seed: int = 0, device=None, **settings) -> Curriculum:
     """The curriculum registered as ``name`` (:data:`CURRICULA`); ``settings`` are the config
-    sections by name (``outpace=OutpaceConfig(...)``, ``pidcrl=...``), each curriculum takes its own."""
+    sections by name (``outpace=OutpaceConfig(...)``, ``pidcrl=...``), each curriculum takes its own.
+    ``device`` (the run's) goes to a curriculum whose constructor takes one (PIDCRL: where Palette
+    runs); the others work on the CPU and move what they give the agent's networks."""
     if name not in CURRICULA:
         raise ValueError(f"unknown curriculum {name!r}; known: {', '.join(CURRICULA)}")
     cls, section = CURRICULA[name]
+    kwargs = {"seed": seed}
+    if device is not None and "device" in inspect.signature(cls.__init__).parameters:
+        kwargs["device"] = device
     if section is None:
-        return cls(spec, seed=seed)
-    return cls(spec, settings.get(section), seed=seed)
+        return cls(spec, **kwargs)
+    return cls(spec, settings.get(section), **kwargs)

@@ -178,8 +178,9 @@ class OUTPACE(Curriculum):
         cost = -prob.log()
         if networks is not None and networks.aim_loss is not None and cfg.distance_weight != 0:
             start = positions[:, :1, :].expand_as(cands).reshape(-1, 2)
+            dev = next(networks.aim_loss.parameters(), flat).device  # the potential's device (and back)
             with torch.no_grad():
-                dist = -networks.aim_loss.potential(start, flat).squeeze(-1)
+                dist = -networks.aim_loss.potential(start.to(dev), flat.to(dev)).squeeze(-1).to(flat.device)
             cost = cost - cfg.distance_weight * normalise_to_unit(dist)
         return cands, cost.reshape(cands.shape[:2])
 

@@ -100,6 +100,7 @@ class PIDCRL(Curriculum):
         spec: the maze.
         config: :class:`PIDCRLConfig`.
         seed: seed of the masks, the sampling noise and the selector.
+        device: where Palette runs (the run's device); its candidates come back to the CPU.
 
     Attributes:
         calls: inpainting calls made; ``fallbacks``: episodes whose candidates were all invalid;
@@ -108,10 +109,10 @@ class PIDCRL(Curriculum):
 
     name = "pidcrl"
 
-    def __init__(self, spec: MazeSpec, config: PIDCRLConfig | None = None, *, seed: int = 0):
+    def __init__(self, spec: MazeSpec, config: PIDCRLConfig | None = None, *, seed: int = 0, device="cpu"):
         super().__init__(spec, seed=seed)
         self.config = cfg = (config or PIDCRLConfig()).validate()
-        palette = load_palette(cfg.checkpoint or shipped_checkpoint(spec), spec)
+        palette = load_palette(cfg.checkpoint or shipped_checkpoint(spec), spec, device=device)
         sampling = palette.config.sampling.with_overrides(sampler=cfg.sampler, steps=cfg.steps)
         self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
                                          footprint=palette.config.footprint)

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.geometry import PixelGeometry
-from pidcrl.hardware import cpu_has_bf16
+from pidcrl.hardware import autocast_bf16, bf16_native, check_device, cpu_has_bf16
 from pidcrl.image import MARKER_SIZE, draw_heatmap, make_masks, recover_markers
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.overrides import (AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, SEED, UNIT, ConfigError, Range, check_numbers,
@@ -182,8 +182,10 @@ class PaletteConfig:
         checkpoint_every: steps between resumable checkpoints.
         seed: seed of the data order, masks, noise and initial weights.
         num_threads: torch threads.
-        bf16: train under bf16 autocast (fp32 master weights) where the CPU supports bf16
-            natively (:func:`cpu_has_bf16`).
+        bf16: train under bf16 autocast (fp32 master weights) where the device supports bf16
+            natively (:func:`pidcrl.hardware.bf16_native`).
+        device: where training runs: ``auto`` (CUDA when torch sees a GPU, else the CPU),
+            ``cpu``, ``cuda`` or ``cuda:N``. The model it writes loads on any device.
     """
 
     resolution: int = 32
@@ -207,6 +209,7 @@ class PaletteConfig:
     seed: int = 0
     num_threads: int = 2
     bf16: bool = True
+    device: str = "auto"
 
     def validate(self) -> "PaletteConfig":
         """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError`."""
@@ -227,6 +230,7 @@ class PaletteConfig:
                               f"geometry rounds sides to multiples of 8); try {max(8, 8 * round(self.resolution / 8))}")
         _check_sampler(self.sampling, self.schedule.num_timesteps)
         self.mask.validate()
+        check_device(self.device)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -237,9 +241,9 @@ class PaletteConfig:
         return config_from_dict(cls, data)
 
 
-def use_bf16(requested: bool) -> bool:
-    """bf16 autocast when requested and the CPU supports it."""
-    return bool(requested) and cpu_has_bf16()
+def use_bf16(requested: bool, device="cpu") -> bool:
+    """bf16 autocast when requested and ``device`` computes bf16 natively (:func:`bf16_native`)."""
+    return bool(requested) and bf16_native(device)
 
 
 def _check_sampler(s: SamplerConfig, num_timesteps: int) -> None:
@@ -274,6 +278,16 @@ class Palette:
                               f"{config.unet.channel_mult}; use fewer levels or another resolution")
         self.network = (network or PaletteUNet(config.unet)).eval()
         self.schedule = NoiseSchedule(config.schedule)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the network (and so the sampling) lives."""
+        return next(self.network.parameters()).device
+
+    def to(self, device) -> "Palette":
+        """Moves the network to ``device`` (``"cpu"``, ``"cuda"``, ...); returns ``self``."""
+        self.network.to(device)
+        return self
 
     @property
     def min_marker_pixels(self) -> int:
@@ -311,8 +325,7 @@ class Palette:
                              f"of {self.spec.name}; draw them with Palette.geometry")
         known = heatmaps[:, None].expand(B, k, 3, H, W).reshape(B * k, 3, H, W).float()
         m = masks.reshape(B * k, 1, H, W)
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if use_bf16(s.bf16) else contextlib.nullcontext()
-        with ctx:
+        with autocast_bf16(self.device, use_bf16(s.bf16, self.device)):
             out = sample(self.network, self.schedule, known, m, sampler=s.sampler, steps=s.steps,
                          generator=generator, clip_x0=s.clip_x0)
         return out.float().reshape(B, k, 3, H, W)
@@ -332,6 +345,7 @@ class Palette:
             ``[B, k, 2]``, ``valid`` ``[B, k]`` and ``status`` ``[B, k]``
             (:class:`~pidcrl.image.MarkerStatus`).
         """
+        heatmaps = heatmaps.to(self.device)  # the one transfer of a call, where the model is not on the CPU
         masks = self.masks(heatmaps, k=k, generator=generator)
         images = self.inpaint(heatmaps, masks, generator=generator, sampling=sampling)
         goals, valid, status = recover_markers(images, self.geometry, self.spec, marker_size=self.config.marker_size,
@@ -377,12 +391,14 @@ def upgrade_config(config: dict[str, Any]) -> dict[str, Any]:
     return config
 
 
-def load_palette(path: str | Path, spec: MazeSpec | str | None = None) -> Palette:
-    """Loads a Palette checkpoint (an inference ``palette.pt`` or a resumable training checkpoint).
+def load_palette(path: str | Path, spec: MazeSpec | str | None = None, *, device="cpu") -> Palette:
+    """Loads a Palette checkpoint (an inference ``palette.pt`` or a resumable training checkpoint),
+    whichever device it was written on.
 
     Args:
         path: the checkpoint file.
         spec: if given, the maze the model must match (refused otherwise).
+        device: where the model goes (``"cpu"``, ``"cuda"``, a ``torch.device``).
 
     Raises:
         PaletteCheckpointError: missing, truncated, foreign or mismatched checkpoint.
@@ -417,4 +433,4 @@ def load_palette(path: str | Path, spec: MazeSpec | str | None = None) -> Palett
                                      f"for {own.name} ({palette.geometry}); retrain it")
     if spec is not None:
         palette.check_compatible(get_maze(spec))
-    return palette
+    return palette.to(device)

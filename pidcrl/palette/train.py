@@ -29,6 +29,7 @@ from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.dataset import load_trajectories
+from pidcrl.hardware import autocast_bf16, resolve_device
 from pidcrl.image import draw_goal
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import ConfigError
@@ -85,7 +86,9 @@ def _prepare(out: Path, cfg: PaletteConfig, *, resume: bool, overwrite: bool) ->
     if resume:
         if not ckpt.exists():
             raise CheckpointError(f"nothing to resume in {out} (no checkpoint.pt); start without --resume")
-        saved, now = json.loads(cfg_path.read_text()), json.loads(json.dumps(cfg.to_dict()))
+        # the saved config with today's defaults for keys added since (device, ...)
+        saved = json.loads(json.dumps(PaletteConfig.from_dict(json.loads(cfg_path.read_text())).to_dict()))
+        now = json.loads(json.dumps(cfg.to_dict()))
         if saved != now:
             diff = [k for k in set(saved) | set(now) if saved.get(k) != now.get(k)]
             raise ConfigError(f"{out} was started with a different config (differs in {sorted(diff)}); resume with "
@@ -135,20 +138,26 @@ def train_palette(
     if len(train_idx) == 0:
         raise ConfigError(f"{data} holds {dataset.shape[0]} episodes: nothing left to train on")
 
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
-    palette = Palette(spec, cfg)  # checks the image geometry before anything is written
+    palette = Palette(spec, cfg).to(device)  # checks the image geometry before anything is written
+    dataset = dataset.to(device)  # moved once: batches, masks and noise are drawn where the network is
     net = palette.network.train()
     ema = copy.deepcopy(net).eval().requires_grad_(False)
     palette.network = ema
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     state = _prepare(out, cfg, resume=resume, overwrite=overwrite)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)  # the data order (and everything, on the CPU)
+    # on another device, masks and noise come from a generator there (on the CPU: the same one)
+    dgen = gen if device.type == "cpu" else torch.Generator(device=device).manual_seed(cfg.seed)
     step, order = 0, torch.zeros(0, dtype=torch.long)
     if state is not None:
         net.load_state_dict(state["train"]["network"])
         ema.load_state_dict(state["network"])
         opt.load_state_dict(state["train"]["optimizer"])
         gen.set_state(state["train"]["generator"])
+        if dgen is not gen and "device_generator" in state["train"]:
+            dgen.set_state(state["train"]["device_generator"])
         step, order = state["train"]["step"], state["train"]["order"]
 
     log_path = out / "train_log.csv"
@@ -158,7 +167,7 @@ def train_palette(
         rows = log_path.read_text().splitlines()
         log_path.write_text("\n".join([rows[0]] + [r for r in rows[1:] if int(r.split(",")[0]) <= step]) + "\n")
 
-    bf16 = use_bf16(cfg.bf16)
+    bf16 = use_bf16(cfg.bf16, device)
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.num_threads)
     bar = None
@@ -175,12 +184,12 @@ def train_palette(
                 if len(order) < cfg.batch_size:
                     order = torch.cat([order, train_idx[torch.randperm(len(train_idx), generator=gen)]])
                 idx, order = order[: cfg.batch_size], order[cfg.batch_size:]
-                x0, masks, weight = training_batch(palette, dataset[idx], gen)
+                x0, masks, weight = training_batch(palette, dataset[idx.to(device)], dgen)
                 lr = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))
                 for group in opt.param_groups:
                     group["lr"] = lr
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    loss = palette_loss(net, palette.schedule, x0, masks, generator=gen,
+                with autocast_bf16(device, bf16):
+                    loss = palette_loss(net, palette.schedule, x0, masks, generator=dgen,
                                         weight=None if cfg.marker_weight == 1.0 else weight)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"Palette loss is {loss.item()} at step {step}; the last good checkpoint "
@@ -208,6 +217,7 @@ def train_palette(
                     ckpt = palette.state()
                     ckpt["train"] = {"network": net.state_dict(), "optimizer": opt.state_dict(),
                                      "generator": gen.get_state(), "step": step, "order": order,
+                                     **({} if dgen is gen else {"device_generator": dgen.get_state()}),
                                      "wall_time_s": time.perf_counter() - t0, "data": str(data)}
                     save_checkpoint(out / "checkpoint.pt", ckpt)
     finally:

@@ -189,9 +189,18 @@ class ScoreSelection(GoalSelection):
 
 def _aim_scores(aim_loss, start: Tensor, goals: Tensor) -> Tensor:
     """``f(s0, g)`` ``[B, k]`` for starts ``[B, 2]`` and candidates ``[B, k, 2]``."""
-    s0 = start[:, None].expand_as(goals).to(goals.dtype)
+    dev = _device_of(aim_loss, goals.device)  # the network's device; the scores come back
+    s0 = start[:, None].expand_as(goals).to(device=dev, dtype=goals.dtype)
     with torch.no_grad():
-        return aim_loss.potential(s0, goals)[..., 0]
+        return aim_loss.potential(s0, goals.to(dev))[..., 0].to(goals.device)
+
+
+def _device_of(module, default: torch.device) -> torch.device:
+    """Where a network (module) lives: its first parameter's device; ``default`` without any."""
+    parameters = getattr(module, "parameters", None)
+    for p in parameters() if callable(parameters) else ():
+        return p.device
+    return default
 
 
 def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
@@ -199,6 +208,8 @@ def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> 
     candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
     B, k = goals.shape[:2]
     T = episode.shape[-1]
+    out_device, dev = goals.device, _device_of(sac_loss, goals.device)
+    episode, goals = episode.to(dev), goals.to(dev)  # one transfer to the networks' device, if any
     obs = episode.get("observation")[:, None].expand(B, k, T, -1)
     act = episode.get("action")[:, None].expand(B, k, T, -1)
     g = goals[:, :, None].expand(B, k, T, 2).to(obs.dtype)
@@ -209,7 +220,7 @@ def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> 
         for i in range(params.shape[0]):
             with params[i].to_module(net):
                 qs.append(net.module(obs, g, act))
-    return torch.stack(qs).mean(0)[..., 0].mean(-1)
+    return torch.stack(qs).mean(0)[..., 0].mean(-1).to(out_device)
 
 
 class AIMSelection(ScoreSelection):

@@ -69,7 +69,8 @@ class PaletteInpainting(StatelessTransform):
         self.images_key = images_key
         self.sampling = sampling
         self.seed = torch.Generator().seed() if seed is None else int(seed)
-        self.generator = torch.Generator().manual_seed(self.seed)
+        # masks and sampling noise are drawn where the model is (on the CPU: today's generator)
+        self.generator = torch.Generator(device=self.palette.device).manual_seed(self.seed)
 
     @property
     def geometry(self):
@@ -85,7 +86,8 @@ class PaletteInpainting(StatelessTransform):
         batch = heatmaps.shape[:-3]
         out = self.palette.propose(heatmaps.reshape(-1, 3, H, W), k=self.k, generator=self.generator,
                                    sampling=self.sampling)
-        return {key: v.reshape(*batch, *v.shape[1:]) for key, v in out.items()}
+        # back where the stream's tensors are (a no-op when the model is on their device)
+        return {key: v.reshape(*batch, *v.shape[1:]).to(heatmaps.device) for key, v in out.items()}
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         heatmaps = self._input(next_tensordict)  # (put a TrajectoryHeatmap before this transform)
