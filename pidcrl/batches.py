@@ -10,7 +10,8 @@ import torch
 
 from pidcrl.objectives import AIMLoss
 
-__all__ = ["STORED_KEYS", "sample_batches", "training_batches", "split_random_walk", "mark_success_terminal"]
+__all__ = ["STORED_KEYS", "sample_batches", "prepare_batch", "training_batches", "split_random_walk",
+           "mark_success_terminal", "train_aim"]
 
 # What the replay buffers keep of each transition (the policy's loc/scale/log-prob are dropped).
 STORED_KEYS = [
@@ -44,16 +45,24 @@ def training_batches(buffer, n: int, *, batch_size: int, aim_loss: AIMLoss, succ
     for all of them (the AIM potential does not change during the phase): the next goal set to
     the transition's goal (so a random-walk switch does not leak into the bootstrap), success
     marked terminal when ``success_threshold`` is given (:func:`mark_success_terminal`), and
-    the AIM reward (:meth:`AIMLoss.reward`). ``walk_buffer`` and ``walk_share``: see
+    the AIM reward (:func:`prepare_batch`). ``walk_buffer`` and ``walk_share``: see
     :func:`sample_batches`."""
 
     def prepare(batch):
-        batch.set_(("next", "desired_goal"), batch["desired_goal"])
-        if success_threshold is not None:
-            mark_success_terminal(batch, success_threshold)
-        return aim_loss.reward(batch)
+        return prepare_batch(batch, aim_loss=aim_loss, success_threshold=success_threshold)
 
     return sample_batches(buffer, n, batch_size, prepare=prepare, walk_buffer=walk_buffer, walk_share=walk_share)
+
+
+def prepare_batch(batch, *, aim_loss: AIMLoss, success_threshold: float | None = None):
+    """A sampled (HER-relabelled) batch made a SAC batch, in place: the next goal set to the
+    transition's goal (so a random-walk switch does not leak into the bootstrap), success marked
+    terminal when ``success_threshold`` is given (:func:`mark_success_terminal`), and the AIM
+    reward written to ``("next", "reward")`` (:meth:`AIMLoss.reward`). Returns the batch."""
+    batch.set_(("next", "desired_goal"), batch["desired_goal"])
+    if success_threshold is not None:
+        mark_success_terminal(batch, success_threshold)
+    return aim_loss.reward(batch)
 
 
 def split_random_walk(episodes):
@@ -78,3 +87,20 @@ def mark_success_terminal(batch, threshold: float) -> None:
     success = (batch["next", "achieved_goal"] - batch["next", "desired_goal"]).norm(dim=-1, keepdim=True) <= threshold
     batch.set_(("next", "terminated"), success)
     batch.set_(("next", "done"), success | batch["next", "truncated"])
+
+
+def train_aim(aim_loss: AIMLoss, aim_optim: torch.optim.Optimizer, buffer, *, updates: int, batch_size: int,
+              check=None) -> None:
+    """``updates`` steps of the AIM potential on batches of ``buffer`` (all sampled first), then
+    its reward normalisation from them (:meth:`AIMLoss.update_reward_normalisation`).
+    ``check(loss)``, when given, sees each loss before its backward pass (a finite-loss check)."""
+    batches = [buffer.sample(batch_size) for _ in range(updates)]
+    for batch in batches:
+        aim_optim.zero_grad(set_to_none=True)
+        loss = aim_loss(batch)["loss_aim"]
+        if check is not None:
+            check(loss.detach())
+        loss.backward()
+        aim_optim.step()
+    if batches:
+        aim_loss.update_reward_normalisation(torch.cat(batches))

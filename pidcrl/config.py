@@ -115,6 +115,12 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def sections(self) -> dict[str, Any]:
+        """The nested settings by name (``agent``, ``aim``, ``outpace``, ``pidcrl``, ...): what
+        :func:`~pidcrl.curricula.make_curriculum` takes, each curriculum its own section."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if dataclasses.is_dataclass(getattr(self, f.name))}
+
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 

@@ -1,4 +1,4 @@
-"""Deterministic test rollouts on the final goal."""
+"""Deterministic test rollouts on the final goal, and the success of collected training episodes."""
 
 from __future__ import annotations
 
@@ -7,13 +7,28 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["evaluate", "first_episode_mask"]
+__all__ = ["evaluate", "first_episode_mask", "episode_success"]
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
     """``[B, T]`` mask of the steps up to and including each row's first ``done``."""
     done = done.long()
     return (done.cumsum(-1) - done) == 0
+
+
+def episode_success(batch: TensorDictBase) -> torch.Tensor:
+    """Whether each episode of a collected batch reached its goal at some step: ``[B]`` for a
+    batch of whole episodes ``[B, T]``; for a flat batch ``[N]`` (a replay buffer's view of it),
+    one value per ``("collector", "traj_ids")``, in the order of the ids."""
+    success = batch.get(("next", "is_success")).reshape(batch.shape)
+    if batch.ndim > 1:
+        return success.any(-1)
+    if ("collector", "traj_ids") not in batch.keys(True):
+        raise KeyError("episode_success needs a batch of whole episodes [B, T], or a flat batch with the "
+                       "collector's ('collector', 'traj_ids'): keep that key when selecting keys")
+    _, episode = batch.get(("collector", "traj_ids")).reshape(-1).unique(return_inverse=True)
+    hits = torch.zeros(int(episode.max()) + 1).index_add_(0, episode, success.float())
+    return hits > 0
 
 
 @torch.no_grad()

@@ -1,10 +1,12 @@
-"""A training run's directory and its whole state: the run directory's files, the checkpoint
-that holds every stateful part (networks, optimisers, buffers, curriculum, every random
-generator) and the resume that continues from it bit for bit.
+"""A training run's directory and its whole state: the run directory's files (their rows, the
+summary and pictures at the end), the checkpoint that holds every stateful part (networks,
+optimisers, buffers, curriculum, every random generator) and the resume that continues from it
+bit for bit.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import random
@@ -22,11 +24,14 @@ from pidcrl.agent import SACAgent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.curricula import Curriculum
+from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
+from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
-           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run"]
+           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run", "append_rows",
+           "eval_row", "curriculum_rows", "solved_reason", "finish_run"]
 
 CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
@@ -34,8 +39,53 @@ CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
 
-def check_run_dir(run_dir: Path, *, overwrite: bool) -> None:
+def append_rows(path: Path, rows, *, mode: str = "a") -> None:
+    """Appends rows to a CSV file (``mode="w"`` starts it), closed after each write so a
+    person can open it while the run goes on."""
+    with Path(path).open(mode, newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+def eval_row(step: int, result: dict, *, train_success: float, wall_time_s: float) -> list:
+    """One ``eval.csv`` row (:data:`EVAL_COLUMNS`): an evaluation's result
+    (:func:`pidcrl.evaluation.evaluate`) at ``step``, the last training episodes' success rate
+    and the run's wall time so far."""
+    row = {"step": step, **result, "train_success": train_success, "wall_time_s": round(wall_time_s, 3)}
+    return [row[c] for c in EVAL_COLUMNS]
+
+
+def curriculum_rows(step: int, goals: torch.Tensor, reached: torch.Tensor) -> list[list]:
+    """The ``curriculum.csv`` rows (:data:`CURRICULUM_COLUMNS`) of one batch of episodes: each
+    episode's goal ``[B, 2]`` and whether it was reached ``[B]``, at the step after the batch."""
+    return [[step, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
+            for i, (g, ok) in enumerate(zip(goals, reached))]
+
+
+def solved_reason(evaluations: int) -> str:
+    """Why a run with ``stop_after_solved=evaluations`` ended early (the summary's ``stopped``)."""
+    return f"solved: {evaluations} consecutive evaluations at success 1.0"
+
+
+def finish_run(run_dir: Path, cfg: TrainConfig, summary: dict, *, curriculum: Curriculum | None = None) -> None:
+    """The end of a run: ``summary.json`` (``summary``, then the curriculum's own statistics when it
+    keeps them), ``success.png`` and ``curriculum.png`` (the goals on the maze)."""
+    run_dir = Path(run_dir)
+    stats = {"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {}
+    (run_dir / "summary.json").write_text(json.dumps({**summary, **stats}, indent=2) + "\n")
+    spec = get_maze(cfg.maze)
+    plot_success_curves({f"{spec.name} {cfg.curriculum}": [run_dir / "eval.csv"]}, run_dir / "success.png",
+                        title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
+    plot_curriculum_goals(run_dir / "curriculum.csv", spec, run_dir / "curriculum.png",
+                          title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
+
+
+def check_run_dir(run_dir: Path, *, overwrite: bool, resumable: bool = True) -> None:
+    """Raises :class:`ConfigError` when ``run_dir`` holds a run and ``overwrite`` is not set (the
+    message offers ``--resume`` for a run that can be resumed)."""
     if (run_dir / "config.json").exists() and not overwrite:
+        if not resumable:
+            raise ConfigError(f"{run_dir} already holds a run; choose another output directory or pass --overwrite "
+                              "to replace it")
         raise ConfigError(f"{run_dir} already holds a run; choose another output directory, pass --resume to "
                           "continue it or --overwrite to replace it")
 
@@ -87,8 +137,7 @@ class RunParts:
             "walk_buffer": None if self.walk_buffer is None else _buffer_state(self.walk_buffer),
             "aim_buffer": _buffer_state(self.aim_buffer),
             "curriculum": self.curriculum.state_dict(),
-            "goal_transform": {"goals": self.goal_transform.goals.clone(), "anchors": self.goal_transform.anchors,
-                               "generator": self.goal_transform.generator.get_state()},
+            "goal_transform": self.goal_transform.goal_state(),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
                     "env": _env_rng(self.env).bit_generator.state,
                     "eval_env": _env_rng(self.eval_env).bit_generator.state},
@@ -108,8 +157,7 @@ class RunParts:
             _load_buffer_state(self.walk_buffer, state["walk_buffer"])
         _load_buffer_state(self.aim_buffer, state["aim_buffer"])
         self.curriculum.load_state_dict(state["curriculum"])
-        self.goal_transform.set_goals(state["goal_transform"]["goals"], state["goal_transform"].get("anchors"))
-        self.goal_transform.generator.set_state(state["goal_transform"]["generator"])
+        self.goal_transform.load_goal_state(state["goal_transform"])
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])

@@ -9,9 +9,6 @@ every ``aim.every_frames`` steps.
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import json
 import random
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -24,27 +21,75 @@ from torchrl.collectors import Collector
 from torchrl.record.loggers import get_logger
 
 from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
-from pidcrl.batches import STORED_KEYS, mark_success_terminal, sample_batches, split_random_walk, training_batches
+from pidcrl.batches import (STORED_KEYS, mark_success_terminal, sample_batches, split_random_walk, train_aim,
+                            training_batches)
 from pidcrl.config import TrainConfig
-from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
+from pidcrl.curricula import AgentNetworks, Curriculum, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
+from pidcrl.evaluation import episode_success as episodes_reached
 from pidcrl.evaluation import evaluate
-from pidcrl.mazes import get_maze
-from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
-from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, check_run_dir, has_checkpoint,
-                              load_run_checkpoint, prepare_run_dir, save_run, truncate_after)
+from pidcrl.mazes import MazeSpec, get_maze
+from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, append_rows, check_run_dir, curriculum_rows,
+                              eval_row, finish_run, has_checkpoint, load_run_checkpoint, prepare_run_dir, save_run,
+                              solved_reason, truncate_after)
 from pidcrl.transforms import CurriculumGoal
 
 # the run's directory and state live in pidcrl.run_state, the learner's batches in pidcrl.batches;
 # their public names are re-exported here, where the loop's users look for them
-__all__ = ["train", "TrainingDivergedError", "prepare_run_dir", "has_checkpoint", "load_run_checkpoint",
-           "sample_batches", "training_batches", "split_random_walk", "mark_success_terminal", "STORED_KEYS",
-           "EVAL_COLUMNS", "CURRICULUM_COLUMNS"]
+__all__ = ["train", "TrainingDivergedError", "seed_run", "make_run_envs", "make_curriculum_goal", "make_run_collector", "prepare_run_dir",
+           "has_checkpoint", "load_run_checkpoint", "sample_batches", "training_batches", "split_random_walk",
+           "mark_success_terminal", "STORED_KEYS", "EVAL_COLUMNS", "CURRICULUM_COLUMNS"]
+
 
 class TrainingDivergedError(RuntimeError):
     """A non-finite loss or Q-value: the run stops and its last good checkpoint is kept."""
 
+
+def seed_run(seed: int) -> None:
+    """Seeds torch, numpy and Python's ``random``, and sets one torch thread (acting is batch-1
+    inference) with denormal floats flushed to zero: Adam's second moments and small gradients
+    drift into denormals, which the CPU handles in slow microcode (flushing measured ~8% more
+    updates/s)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+
+
+def make_run_envs(cfg: TrainConfig, spec: MazeSpec):
+    """A run's envs: ``(env, eval_env)``, the training env of ``cfg.num_envs`` copies and the
+    evaluation env of ``cfg.eval_episodes`` copies (reaching the goal ends its episodes; seeded
+    ``cfg.seed + 10000``)."""
+    env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
+    eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
+    return env, eval_env
+
+
+def make_curriculum_goal(cfg: TrainConfig, spec: MazeSpec, curriculum: Curriculum) -> CurriculumGoal:
+    """The run's :class:`CurriculumGoal` transform (the random walk after success as ``cfg`` says),
+    holding the curriculum's first goals; append it to the training env."""
+    goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
+                                    resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)
+    goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
+    return goal_transform
+
+
+def make_run_collector(cfg: TrainConfig, spec: MazeSpec, env, policy, *, collected: int = 0) -> Collector:
+    """The run's ``Collector``: one batch is one episode of every copy and every batch starts
+    with a reset, so the goals a curriculum picks after a batch are the goals of the next one
+    (``collected``: the steps a resumed run has already made)."""
+    frames_per_batch = cfg.num_envs * spec.horizon
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=max(cfg.total_steps - collected, frames_per_batch),
+        init_random_frames=max(cfg.agent.init_random_frames - collected, 0),
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=False,
+    )
 
 
 
@@ -80,46 +125,25 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         state = None
         check_run_dir(run_dir, overwrite=overwrite)
     spec = get_maze(cfg.maze)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
-    torch.set_num_threads(1)
-    # Adam's second moments and small gradients drift into denormal floats, which the CPU
-    # handles in slow microcode: flushing them to zero measured ~8% more updates/s.
-    torch.set_flush_denormal(True)
+    seed_run(cfg.seed)
 
-    env = make_env(spec, num_envs=cfg.num_envs, seed=cfg.seed)
-    eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
+    # the order of construction is the order of the random draws: kept, so a seed gives the same run
+    env, eval_env = make_run_envs(cfg, spec)
     agent = make_sac_agent(env, spec, cfg.agent)
     aim_loss, aim_optim, aim_buffer = make_aim(spec, cfg.aim, cfg.agent)
     replay = make_her_replay_buffer(spec, cfg.agent)
     walk_buffer = make_her_replay_buffer(spec, cfg.agent) if cfg.random_walk_buffer > 0 else None
     # each curriculum takes its own section of the config (CURRICULA), by name
-    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed,
-                                 **{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
-                                    if dataclasses.is_dataclass(getattr(cfg, f.name))})
+    curriculum = make_curriculum(cfg.curriculum, spec, seed=cfg.seed, **cfg.sections())
     networks = AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
-    goal_transform = CurriculumGoal(spec, random_walk=cfg.random_walk, random_walk_every=cfg.random_walk_every,
-                                    resample_on_reach=cfg.random_walk_resample_on_reach, seed=cfg.seed)
-    goal_transform.set_goals(curriculum.initial_goals(cfg.num_envs))
+    goal_transform = make_curriculum_goal(cfg, spec, curriculum)
     env.append_transform(goal_transform)
     parts = RunParts(agent=agent, aim_loss=aim_loss, aim_optim=aim_optim, replay=replay, walk_buffer=walk_buffer,
                       aim_buffer=aim_buffer,
                       curriculum=curriculum, goal_transform=goal_transform, env=env, eval_env=eval_env)
 
     collected = state["step"] if state else 0
-    # One batch = one episode of every copy, and every batch starts with a reset, so the goals
-    # the curriculum picks after a batch are the goals of the next one.
-    frames_per_batch = cfg.num_envs * spec.horizon
-    collector = Collector(
-        env,
-        agent.policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=max(cfg.total_steps - collected, frames_per_batch),
-        init_random_frames=max(cfg.agent.init_random_frames - collected, 0),
-        reset_at_each_iter=True,
-        auto_register_policy_transforms=False,
-    )
+    collector = make_run_collector(cfg, spec, env, agent.policy, collected=collected)
 
     # Everything is built: only now does the run write its files.
     eval_path, goals_path = run_dir / "eval.csv", run_dir / "curriculum.csv"
@@ -128,8 +152,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         truncate_after(run_dir, collected)
     else:
         prepare_run_dir(run_dir, cfg, overwrite=overwrite)
-        _write_rows(eval_path, [EVAL_COLUMNS], mode="w")
-        _write_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
+        append_rows(eval_path, [EVAL_COLUMNS], mode="w")
+        append_rows(goals_path, [CURRICULUM_COLUMNS], mode="w")
     recorder = None
     if cfg.record:
         recorder = TrajectoryRecorder(run_dir / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
@@ -166,15 +190,14 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             if walks.shape[0]:  # (TensorDict.numel() of an empty batch is 1)
                 walk_buffer.extend(walks)
         collected += data.numel()
-        episode_success = data["next", "is_success"].any(-1)
+        episode_success = episodes_reached(data)
 
         goals = data["desired_goal"][:, 0]
 
         def adopt(next_goals):
             """The next episodes' goals reach the env; the curriculum and dataset rows are written."""
             goal_transform.set_goals(next_goals, curriculum.walk_anchors() if cfg.random_walk_anchor == "candidates" else None)
-            _write_rows(goals_path, ([collected, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
-                                     for i, (g, ok) in enumerate(zip(goals, episode_success))))
+            append_rows(goals_path, curriculum_rows(collected, goals, episode_success))
             if recorder is not None:
                 recorder.append(positions=episode_positions(data), goals=goals, next_goals=next_goals, step=collected)
 
@@ -190,7 +213,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
 
         if collected >= counters["next_aim"]:
             counters["next_aim"] += cfg.aim.every_frames
-            _train_aim(aim_loss, aim_optim, aim_buffer, cfg, run_dir, collected)
+            train_aim(aim_loss, aim_optim, aim_buffer, updates=cfg.aim.updates, batch_size=cfg.aim.batch_size,
+                      check=lambda loss: _check_finite({"loss_aim": loss}, run_dir, collected))
 
         if collected >= cfg.agent.init_random_frames:
             torch.set_num_threads(cfg.num_threads if pool is None else 1)
@@ -218,9 +242,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             counters["eval_time"] += time.perf_counter() - t0
             counters["last_success"] = result["success_rate"]
             counters["solved_streak"] = counters["solved_streak"] + 1 if result["success_rate"] >= 1.0 else 0
-            row = {"step": counters["next_eval"], **result, "train_success": episode_success.float().mean().item(),
-                   "wall_time_s": round(time.perf_counter() - start, 3)}
-            _write_rows(eval_path, [[row[c] for c in EVAL_COLUMNS]])
+            append_rows(eval_path, [eval_row(counters["next_eval"], result,
+                                             train_success=episode_success.float().mean().item(),
+                                             wall_time_s=time.perf_counter() - start)])
             for key in ("success_rate", "final_distance"):
                 logger.log_scalar(f"eval/{key}", result[key], step=counters["next_eval"])
             counters["next_eval"] += cfg.eval_every
@@ -243,20 +267,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     counters["elapsed"] = time.perf_counter() - start
     if saved_step != collected:
         save_run(run_dir, cfg, parts, collected, counters)
-    (run_dir / "summary.json").write_text(json.dumps(
-        {"steps": collected, "wall_time_s": round(counters["elapsed"], 3),
-         "stopped": (f"solved: {cfg.stop_after_solved} consecutive evaluations at success 1.0" if solved()
-                     else "step budget"),
-         "curriculum_time_s": round(counters["curriculum_time"], 3),
-         "eval_time_s": round(counters.get("eval_time", 0.0), 3),
-         "overlap_curriculum": cfg.overlap_curriculum,
-         **({"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {})}, indent=2) + "\n")
-    plot_success_curves({f"{spec.name} {cfg.curriculum}": [eval_path]}, run_dir / "success.png",
-                        title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
-    plot_curriculum_goals(goals_path, spec, run_dir / "curriculum.png",
-                          title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
+    finish_run(run_dir, cfg, {
+        "steps": collected, "wall_time_s": round(counters["elapsed"], 3),
+        "stopped": solved_reason(cfg.stop_after_solved) if solved() else "step budget",
+        "curriculum_time_s": round(counters["curriculum_time"], 3),
+        "eval_time_s": round(counters.get("eval_time", 0.0), 3),
+        "overlap_curriculum": cfg.overlap_curriculum}, curriculum=curriculum)
     return eval_path
-
 
 
 def _check_finite(metrics: dict, run_dir: Path, step: int) -> None:
@@ -266,23 +283,3 @@ def _check_finite(metrics: dict, run_dir: Path, step: int) -> None:
             f"non-finite {', '.join(bad)} at step {step}; training stopped before writing a checkpoint, so "
             f"{run_dir / 'checkpoint.pt'} is the last good state. Lower agent.lr (or aim.lr) and continue with "
             "--resume, or start again with --overwrite")
-
-
-def _write_rows(path: Path, rows, *, mode: str = "a") -> None:
-    """Appends rows to a CSV file (``mode="w"`` starts it), closed after each write so a
-    person can open it while the run goes on."""
-    with path.open(mode, newline="") as f:
-        csv.writer(f).writerows(rows)
-
-
-def _train_aim(aim_loss, aim_optim, aim_buffer, cfg: TrainConfig, run_dir: Path, step: int) -> None:
-    """``aim.updates`` steps of the AIM potential, then its reward normalisation from them."""
-    batches = [aim_buffer.sample(cfg.aim.batch_size) for _ in range(cfg.aim.updates)]
-    for batch in batches:
-        aim_optim.zero_grad(set_to_none=True)
-        loss = aim_loss(batch)["loss_aim"]
-        _check_finite({"loss_aim": loss.detach()}, run_dir, step)
-        loss.backward()
-        aim_optim.step()
-    if batches:
-        aim_loss.update_reward_normalisation(torch.cat(batches))

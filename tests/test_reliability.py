@@ -58,13 +58,13 @@ KILLER = textwrap.dedent("""
     import pidcrl.train as t
     from pidcrl.config import TrainConfig, apply_overrides
     run_dir, kill_at, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-    write_rows = t._write_rows
+    write_rows = t.append_rows
     def write_and_maybe_die(path, rows, *, mode="a"):
         rows = list(rows)
         write_rows(path, rows, mode=mode)
         if path.name == "eval.csv" and rows and rows[-1][0] == kill_at:
             os.kill(os.getpid(), signal.SIGKILL)  # mid-run, after rows the checkpoint does not hold
-    t._write_rows = write_and_maybe_die
+    t.append_rows = write_and_maybe_die
     t.train(apply_overrides(TrainConfig(), overrides), run_dir, progress=False)
 """)
 

@@ -64,6 +64,16 @@ class CurriculumGoal(Transform):
         self.goals = torch.as_tensor(goals, dtype=torch.float32).clone()
         self.anchors = None if anchors is None else torch.as_tensor(anchors, dtype=torch.float32).clone()
 
+    def goal_state(self) -> dict:
+        """What a checkpoint keeps of the transform: the goals, the walk anchors and the state of
+        the random-walk generator (:meth:`load_goal_state` restores it)."""
+        return {"goals": self.goals.clone(), "anchors": self.anchors, "generator": self.generator.get_state()}
+
+    def load_goal_state(self, state: dict) -> None:
+        """Restores what :meth:`goal_state` returned."""
+        self.set_goals(state["goals"], state.get("anchors"))
+        self.generator.set_state(state["generator"])
+
     def _goals_for(self, like: torch.Tensor) -> torch.Tensor:
         return self.goals.to(like.device).expand_as(like).clone()
 
