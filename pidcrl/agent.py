@@ -317,11 +317,12 @@ class _HERReplayBuffer(HERReplayBuffer):
 
 
 def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, capacity: int | None = None,
-                           strategy: str = "future") -> HERReplayBuffer:
+                           strategy: str = "future", batch_size: int | None = None) -> HERReplayBuffer:
     """A 1-D ``HERReplayBuffer`` relabelling with the next achieved goals ("future" by default).
 
     Extend it with whole episodes (``data.reshape(-1)`` of a ``[num_envs, horizon]`` batch) and
-    sample with an explicit size (``rb.sample(n)``, or :func:`pidcrl.train.sample_batches`).
+    sample with an explicit size (``rb.sample(n)``, or :func:`pidcrl.train.sample_batches`), or
+    give it a ``batch_size`` for ``rb.sample()`` (what torchrl's ``ReplayBufferTrainer`` calls).
     ``capacity`` defaults to the SAC config's buffer size.
     """
     cfg = config or SACConfig()
@@ -331,6 +332,7 @@ def make_her_replay_buffer(spec: MazeSpec, config: SACConfig | None = None, *, c
         strategy=strategy,
         achieved_goal_key=("next", "achieved_goal"),
         storage=LazyTensorStorage(capacity or cfg.buffer_size),
+        batch_size=batch_size,
     )
 
 
