@@ -5,6 +5,8 @@ Phases, each writing under one root folder (default ``runs/<maze>``)::
     teacher   OUTPACE, recording the trajectory dataset   -> <root>/teacher/seed<S>/dataset
     palette   Palette trained on that dataset              -> <root>/palette/palette.pt
     pidcrl    PIDCRL with that model (else the shipped one) -> <root>/pidcrl-<selector>/seed<n>
+    trainer   the same PIDCRL run through torchrl's stock    -> <root>/trainer-pidcrl-<selector>/seed<n>
+              SACTrainer with pidcrl's hooks (pidcrl.trainers; no checkpoint, no --resume)
     outpace   OUTPACE without recording (the baseline)     -> <root>/outpace/seed<n>
     none      no curriculum                                -> <root>/none/seed<n>
     report    curves, steps-to-success table, goal picture -> <root>/report
@@ -29,7 +31,7 @@ from pidcrl.palette.model import PaletteConfig
 
 __all__ = ["Recipe", "run_recipe", "PHASES"]
 
-PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report")
+PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report", "trainer")
 
 
 @dataclass
@@ -84,25 +86,36 @@ def _parser(description: str | None) -> argparse.ArgumentParser:
 
 
 def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | None = None, *, seeds, record=False,
-              checkpoint="", skip_existing=False) -> list[Path]:
+              checkpoint="", skip_existing=False, stock_trainer=False) -> list[Path]:
     from pidcrl.train import has_checkpoint, train
 
+    if stock_trainer:
+        from pidcrl.trainers import sac_trainer_config, train_with_sac_trainer
+
+        if args.resume:
+            raise ConfigError("the trainer phase runs torchrl's SACTrainer, which writes no checkpoint to resume "
+                              "from; start it again with --overwrite, or use the pidcrl phase for resumable runs")
     overrides = list(args.overrides) + ([f"total_steps={args.steps}"] if args.steps is not None else [])
     out = []
     # every seed's config is checked before the first run starts
     cfgs = [recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
             for seed in seeds]
+    if stock_trainer:
+        cfgs = [sac_trainer_config(cfg) for cfg in cfgs]
     for seed, cfg in zip(seeds, cfgs):
-        # PIDCRL runs are filed by their selector: pidcrl-<selector>/seed<n>
-        run_dir = root / (folder or f"pidcrl-{cfg.pidcrl.selector}") / f"seed{seed}"
+        # PIDCRL runs are filed by their selector: pidcrl-<selector>/seed<n> (trainer-pidcrl-<selector>/seed<n>)
+        run_dir = root / (folder or f"{'trainer-' if stock_trainer else ''}pidcrl-{cfg.pidcrl.selector}") / f"seed{seed}"
         if skip_existing and (run_dir / "summary.json").exists():
             print(f"skip {run_dir} (done)")
             out.append(run_dir / "eval.csv")
             continue
-        resume = (args.resume or skip_existing) and not args.overwrite and has_checkpoint(run_dir)
-        if resume:
-            print(f"resume {run_dir}")
-        out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
+        if stock_trainer:
+            out.append(train_with_sac_trainer(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
+        else:
+            resume = (args.resume or skip_existing) and not args.overwrite and has_checkpoint(run_dir)
+            if resume:
+                print(f"resume {run_dir}")
+            out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
         print(f"wrote {out[-1]}")
     return out
 
@@ -165,10 +178,10 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
         if args.phase == "report":
             return [_report(recipe, root)]
         own = root / "palette" / "palette.pt"
-        if args.phase == "pidcrl":
+        if args.phase in ("pidcrl", "trainer"):
             ckpt = str(args.checkpoint or (own if own.exists() else ""))
-            return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds,
-                             checkpoint=ckpt)
+            return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds, checkpoint=ckpt,
+                             stock_trainer=args.phase == "trainer")
         # pipeline
         tseed = recipe.teacher_seed
         done = []
