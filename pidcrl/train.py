@@ -26,7 +26,7 @@ from torchrl.record.loggers import get_logger
 from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
 from pidcrl.batches import STORED_KEYS, mark_success_terminal, sample_batches, split_random_walk, training_batches
 from pidcrl.config import TrainConfig
-from pidcrl.curricula import AgentNetworks, episode_positions, make_curriculum
+from pidcrl.curricula import AgentNetworks, episode_outcomes, episode_positions, make_curriculum
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
@@ -166,9 +166,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
             if walks.shape[0]:  # (TensorDict.numel() of an empty batch is 1)
                 walk_buffer.extend(walks)
         collected += data.numel()
-        episode_success = data["next", "is_success"].any(-1)
-
-        goals = data["desired_goal"][:, 0]
+        goals, episode_success = episode_outcomes(data)
 
         def adopt(next_goals):
             """The next episodes' goals reach the env; the curriculum and dataset rows are written."""
@@ -201,6 +199,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
                                        walk_buffer=walk_buffer, walk_share=cfg.random_walk_buffer)
             for batch in batches:
                 metrics.update(agent.update(batch))
+                metrics.update(curriculum.learn(batch, networks))  # VDS's Q ensemble trains on the same batches
             _check_finite(metrics, run_dir, collected)
             for key, value in metrics.items():  # the last value of each, critic and actor steps alike
                 logger.log_scalar(f"train/{key}", float(value), step=collected)

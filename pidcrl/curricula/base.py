@@ -11,7 +11,8 @@ from tensordict import TensorDictBase
 
 from pidcrl.mazes import MazeSpec
 
-__all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "episode_positions"]
+__all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "episode_positions", "episode_outcomes", "free_space_goals",
+           "uniform_goals"]
 
 
 @dataclass
@@ -28,6 +29,33 @@ def episode_positions(episodes: TensorDictBase) -> torch.Tensor:
     the start state followed by every next state."""
     first = episodes.get("achieved_goal")[..., :1, :]
     return torch.cat([first, episodes.get(("next", "achieved_goal"))], dim=-2)
+
+
+def episode_outcomes(episodes: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """The curriculum goal ``[B, 2]`` of each of a batch of whole episodes ``[B, T]`` (its first
+    desired goal, not a random-walk goal set after success) and whether it was reached ``[B]``
+    (success at any step: the random walk only starts once the curriculum goal is reached)."""
+    return episodes.get("desired_goal")[:, 0], episodes.get(("next", "is_success")).reshape(episodes.shape).any(-1)
+
+
+def uniform_goals(spec: MazeSpec, n: int, *, generator: torch.Generator) -> torch.Tensor:
+    """``n`` goals ``[n, 2]`` uniform in the maze's goal bounds (walls included)."""
+    lo, hi = torch.tensor(spec.goal_low), torch.tensor(spec.goal_high)
+    return lo + torch.rand(n, 2, generator=generator) * (hi - lo)
+
+
+def free_space_goals(spec: MazeSpec, n: int, *, generator: torch.Generator) -> torch.Tensor:
+    """``n`` goals ``[n, 2]`` uniform over the free space the agent's centre can reach (walls
+    inflated by the agent's radius: :meth:`~pidcrl.mazes.MazeSpec.free_boxes`) inside the goal
+    bounds: a box is drawn by its area, then a point in it."""
+    boxes = torch.as_tensor(spec.free_boxes(margin=spec.agent_radius))
+    lo, hi = torch.tensor(spec.goal_low, dtype=boxes.dtype), torch.tensor(spec.goal_high, dtype=boxes.dtype)
+    low = torch.maximum(boxes[:, [0, 2]], lo)
+    high = torch.minimum(boxes[:, [1, 3]], hi)
+    area = (high - low).clamp_min(0).prod(-1)
+    pick = torch.multinomial(area, n, replacement=True, generator=generator)
+    u = torch.rand(n, 2, generator=generator, dtype=boxes.dtype)
+    return (low[pick] + u * (high[pick] - low[pick])).float()
 
 
 class Curriculum(abc.ABC):
@@ -64,6 +92,13 @@ class Curriculum(abc.ABC):
         """Goals ``[B, 2]`` for the next episodes, given the finished episodes ``[B, T]``
         (keys ``achieved_goal``, ``("next", "achieved_goal")``, ``desired_goal``, ...) and what
         :meth:`prepare` returned for them (``None`` when it was not called)."""
+
+    def learn(self, batch: TensorDictBase, networks: AgentNetworks) -> dict[str, torch.Tensor]:
+        """Called by the training loop with every SAC batch (its reward already the AIM reward,
+        success marked terminal), right after the agent's update on it: for a curriculum that
+        trains networks of its own on the agent's replay data (VDS's Q ensemble). Returns the
+        losses to log (``train/<key>``). Default: nothing to learn (``{}``)."""
+        return {}
 
     def walk_anchors(self) -> torch.Tensor | None:
         """Points ``[B, n, 2]`` (NaN: none) the random walk after success may centre on

@@ -31,16 +31,18 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from pidcrl.mazes import MazeSpec, get_maze
 
 __all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-           "SELECTORS", "register_selector", "make_selector", "twin_q_over_trajectory"]
+           "SELECTORS", "register_selector", "make_selector", "twin_q", "twin_q_over_trajectory", "deterministic_action",
+           "policy_value"]
 
 
 class GoalSelection(Transform, abc.ABC):
@@ -194,6 +196,40 @@ def _aim_scores(aim_loss, start: Tensor, goals: Tensor) -> Tensor:
         return aim_loss.potential(s0, goals)[..., 0]
 
 
+def twin_q(sac_loss, observation: Tensor, goal: Tensor, action: Tensor) -> Tensor:
+    """Mean over the twin Q-networks of torchrl's ``SACLoss`` of ``Q(o, g, a)``: observations
+    ``[..., d_o]``, goals ``[..., 2]`` and actions ``[..., d_a]`` of one batch shape -> ``[...]``
+    (no gradient). The one place that calls the agent's critic outside its update."""
+    net = sac_loss.qvalue_network
+    params = sac_loss.qvalue_network_params
+    qs = []
+    with torch.no_grad():
+        for i in range(params.shape[0]):
+            with params[i].to_module(net):
+                qs.append(net.module(observation, goal.to(observation.dtype), action))
+    return torch.stack(qs).mean(0)[..., 0]
+
+
+def deterministic_action(sac_loss, observation: Tensor, goal: Tensor) -> Tensor:
+    """The actor's deterministic action ``tanh(loc)`` for observations ``[..., d_o]`` and goals
+    ``[..., 2]`` of one batch shape (the action evaluation takes; no gradient)."""
+    batch = observation.shape[:-1]
+    td = TensorDict({"observation": observation.reshape(-1, observation.shape[-1]),
+                     "desired_goal": goal.to(observation.dtype).reshape(-1, goal.shape[-1])}, [batch.numel()])
+    actor = sac_loss.actor_network
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), \
+            sac_loss.actor_network_params.to_module(actor):
+        action = actor(td).get("action")
+    return action.reshape(*batch, -1)
+
+
+def policy_value(sac_loss, observation: Tensor, goal: Tensor) -> Tensor:
+    """``Q(o, pi(o, g), g)``, the twin-Q mean (:func:`twin_q`) at the actor's deterministic action
+    (:func:`deterministic_action`): the agent's value of reaching ``g`` from ``o``. Observations
+    ``[..., d_o]`` and goals ``[..., 2]`` of one batch shape -> ``[...]``."""
+    return twin_q(sac_loss, observation, goal, deterministic_action(sac_loss, observation, goal))
+
+
 def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
     """Mean over the twin Q-networks and over the episode's steps of ``Q(o_t, g, a_t)`` for every
     candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
@@ -201,15 +237,8 @@ def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> 
     T = episode.shape[-1]
     obs = episode.get("observation")[:, None].expand(B, k, T, -1)
     act = episode.get("action")[:, None].expand(B, k, T, -1)
-    g = goals[:, :, None].expand(B, k, T, 2).to(obs.dtype)
-    net = sac_loss.qvalue_network
-    params = sac_loss.qvalue_network_params
-    qs = []
-    with torch.no_grad():
-        for i in range(params.shape[0]):
-            with params[i].to_module(net):
-                qs.append(net.module(obs, g, act))
-    return torch.stack(qs).mean(0)[..., 0].mean(-1)
+    g = goals[:, :, None].expand(B, k, T, 2)
+    return twin_q(sac_loss, obs, g, act).mean(-1)
 
 
 class AIMSelection(ScoreSelection):
