@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
-from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
+from pidcrl.curricula import (CURRICULA, HGGConfig, OutpaceConfig, PIDCRLConfig)
 from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, Range, apply_overrides, check_numbers, config_from_dict
@@ -25,7 +25,8 @@ class TrainConfig:
 
     Attributes:
         maze: registered maze name.
-        curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"`` or ``"pidcrl"``.
+        curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"``, ``"pidcrl"``,
+            ``"hgg"`` (or another registered one).
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one
@@ -58,6 +59,7 @@ class TrainConfig:
         aim: AIM settings.
         outpace: OUTPACE settings (used when ``curriculum="outpace"``).
         pidcrl: PIDCRL settings (used when ``curriculum="pidcrl"``).
+        hgg: HGG settings (``curriculum="hgg"``).
     """
 
     maze: str = "PointUMaze"
@@ -82,6 +84,7 @@ class TrainConfig:
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
     pidcrl: PIDCRLConfig = field(default_factory=PIDCRLConfig)
+    hgg: HGGConfig = field(default_factory=HGGConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""
@@ -101,10 +104,9 @@ class TrainConfig:
             close = difflib.get_close_matches(self.curriculum, list(CURRICULA), n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown curriculum {self.curriculum!r}.{hint} Known: {', '.join(CURRICULA)}")
-        self.agent.validate()
-        self.aim.validate()
-        self.outpace.validate()
-        self.pidcrl.validate()
+        for f in dataclasses.fields(self):  # every section: the agent, AIM and each curriculum's
+            if dataclasses.is_dataclass(section := getattr(self, f.name)):
+                section.validate()
         if self.curriculum == "pidcrl" and not self.pidcrl.checkpoint:
             try:
                 shipped_checkpoint(get_maze(self.maze))

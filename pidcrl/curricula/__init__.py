@@ -1,13 +1,16 @@
-"""Goal curricula behind one interface: none, the teacher (OUTPACE) and PIDCRL."""
+"""Goal curricula behind one interface: none, the teacher (OUTPACE), PIDCRL and the paper's
+baselines HGG."""
 
-from pidcrl.curricula.base import AgentNetworks, Curriculum, NoCurriculum, episode_positions
+from pidcrl.curricula.base import (AgentNetworks, Curriculum, NoCurriculum, episode_outcomes, episode_positions,
+                                   free_space_goals, uniform_goals)
+from pidcrl.curricula.hgg import HGG, HGGConfig
 from pidcrl.curricula.outpace import OUTPACE, KernelGoalClassifier, OutpaceConfig, candidate_states
-
 from pidcrl.curricula.pidcrl import PIDCRL, PIDCRLConfig, shipped_checkpoint
 
 __all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "OUTPACE", "OutpaceConfig", "KernelGoalClassifier",
-           "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "candidate_states", "episode_positions",
-           "make_curriculum", "register_curriculum", "CURRICULA"]
+           "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "HGG", "HGGConfig",
+           "candidate_states", "episode_positions", "episode_outcomes",
+           "free_space_goals", "uniform_goals", "make_curriculum", "register_curriculum", "CURRICULA"]
 
 #: Registered curricula: name -> (class, the TrainConfig section holding its settings or None).
 CURRICULA: dict[str, tuple[type[Curriculum], str | None]] = {}
@@ -25,6 +28,7 @@ def register_curriculum(name: str, cls: type[Curriculum], *, config: str | None 
 register_curriculum("none", NoCurriculum)
 register_curriculum("outpace", OUTPACE, config="outpace")
 register_curriculum("pidcrl", PIDCRL, config="pidcrl")
+register_curriculum("hgg", HGG, config="hgg")
 
 
 def make_curriculum(name: str, spec, *, seed: int = 0, **settings) -> Curriculum:

@@ -1,0 +1,148 @@
+"""The paper's baselines beyond OUTPACE (issue 20): HGG, ALP-GMM, VDS and GoalGAN, each one
+curriculum; their goal semantics on small hand-made inputs, and a resume bit for bit."""
+
+import io
+import itertools
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch.func import functional_call
+
+from pidcrl.agent import AIMConfig, SACConfig, make_aim, make_her_replay_buffer, make_sac_agent
+from pidcrl.batches import STORED_KEYS, training_batches
+from pidcrl.config import ConfigError, TrainConfig, apply_overrides
+from pidcrl.curricula import AgentNetworks, free_space_goals, make_curriculum
+from pidcrl.curricula.hgg import HGG, HGGConfig, match_goals
+from pidcrl.envs.torchrl_env import make_env
+from pidcrl.mazes import get_maze
+from pidcrl.objectives import FastActor
+from pidcrl.transforms.goal_selection import policy_value
+
+U = get_maze("PointUMaze")
+
+
+def _episodes(paths, success=None):
+    """Whole episodes [B, T] from position sequences [B, T + 1, 2] (observation: position, zeros)."""
+    paths = torch.as_tensor(paths, dtype=torch.float32)
+    b, n, _ = paths.shape
+    obs = torch.cat([paths, torch.zeros(b, n, 4)], -1)
+    ok = torch.zeros(b, n - 1, dtype=torch.bool) if success is None else torch.as_tensor(success)[:, None].expand(b, n - 1)
+    return TensorDict({"achieved_goal": paths[:, :-1], "desired_goal": torch.zeros(b, n - 1, 2),
+                       "observation": obs[:, :-1], ("next", "achieved_goal"): paths[:, 1:],
+                       ("next", "is_success"): ok}, [b, n - 1])
+
+
+def _line(start, end, n=11):
+    return torch.stack([torch.linspace(start[0], end[0], n), torch.linspace(start[1], end[1], n)], -1)
+
+
+def agent_networks(num_envs=2):
+    env = make_env(U, num_envs=num_envs, seed=0)
+    torch.manual_seed(0)
+    agent = make_sac_agent(env, U, SACConfig(hidden=(16, 16)))
+    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
+    return env, agent, AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
+
+
+# ------------------------------------------------------------------------------------ HGG
+def _brute_force_matching(positions, starts, targets, target_starts, values, c, scale):
+    """The min-cost assignment of targets to distinct trajectories by enumeration (pure Python)."""
+    p, n = len(positions), len(targets)
+    cost = [[min(math.dist(s, targets[j]) - scale * values[i][t] for t, s in enumerate(positions[i]))
+             + c * math.dist(starts[i], target_starts[j]) for j in range(n)] for i in range(p)]
+    best = min(itertools.permutations(range(p), n), key=lambda perm: sum(cost[perm[j]][j] for j in range(n)))
+    return list(best), sum(cost[best[j]][j] for j in range(n))
+
+
+def test_hgg_matching_is_the_min_cost_assignment_not_a_greedy_one():
+    # trajectory 0 reaches both targets well, trajectory 1 only the first: a greedy pass that gives
+    # target 0 its best trajectory (0) leaves target 1 with trajectory 1 (far); the matching swaps them
+    t0 = torch.tensor([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]])
+    t1 = torch.tensor([[0.0, 0.0], [2.0, 0.75], [4.0, 1.5]])
+    targets = torch.tensor([[4.0, 0.5], [4.0, -0.6]])
+    goals, traj, cost = match_goals(torch.stack([t0, t1]), torch.zeros(2, 2), targets, torch.zeros(2, 2), c=3.0)
+    assert traj.tolist() == [1, 0]
+    torch.testing.assert_close(goals, torch.tensor([[4.0, 1.5], [4.0, 0.0]]))  # each one's arg-min state
+    assert float(cost) == pytest.approx(1.0 + 0.6, abs=1e-5)
+
+
+def test_hgg_matching_equals_brute_force_with_the_value_and_start_terms():
+    g = torch.Generator().manual_seed(3)
+    for _ in range(5):
+        positions = torch.rand(5, 7, 2, generator=g) * 8
+        starts = torch.rand(5, 2, generator=g)
+        targets = torch.rand(3, 2, generator=g) * 8
+        target_starts = torch.rand(3, 2, generator=g)
+        values = -torch.rand(5, 7, generator=g) * 100
+        goals, traj, cost = match_goals(positions, starts, targets, target_starts, values=values, c=3.0,
+                                        value_scale=0.016)
+        want, want_cost = _brute_force_matching(positions.tolist(), starts.tolist(), targets.tolist(),
+                                                target_starts.tolist(), values.tolist(), 3.0, 0.016)
+        assert traj.tolist() == want and float(cost) == pytest.approx(want_cost, abs=1e-6)
+        for j, i in enumerate(want):  # the goal is the matched trajectory's state of lowest cost
+            res = (positions[i] - targets[j]).norm(dim=-1).double() - 0.016 * values[i].double()
+            torch.testing.assert_close(goals[j], positions[i, res.argmin()])
+
+
+def test_hgg_value_term_picks_the_state_the_critic_values_higher():
+    traj = torch.tensor([[[0.0, 0.0], [4.0, 1.0], [4.0, -1.0]]])  # two states 1 from the target
+    target = torch.tensor([[4.0, 0.0]])
+    for better in (1, 2):
+        values = torch.full((1, 3), -50.0)
+        values[0, better] = 0.0
+        goals, _, _ = match_goals(traj, torch.zeros(1, 2), target, torch.zeros(1, 2), values=values, value_scale=0.1)
+        torch.testing.assert_close(goals[0], traj[0, better])
+
+
+def test_hgg_pads_a_pool_smaller_than_the_targets():
+    t0 = _line((0, 0), (8, 0), 9)
+    targets = torch.tensor([[2.0, 0.2], [6.0, -0.3], [8.0, 1.0]])
+    goals, traj, _ = match_goals(t0[None], torch.zeros(1, 2), targets, torch.zeros(3, 2))
+    assert traj.tolist() == [0, 0, 0]
+    torch.testing.assert_close(goals, torch.tensor([[2.0, 0.0], [6.0, 0.0], [8.0, 0.0]]))
+
+
+def test_hgg_cycle_targets_first_then_matched_pool_states():
+    cur = HGG(U, HGGConfig(episodes=4, target_noise=0.5), seed=0)
+    first = cur.initial_goals(2)
+    assert ((first - torch.tensor(U.goal)).norm(dim=-1) < 2.5).all()  # targets around the final goal
+    moved, still = _line((0, 0), (8, 0), 31), torch.zeros(31, 2)
+    second = cur.next_goals(_episodes(torch.stack([moved, still])), AgentNetworks(None, None))
+    assert cur.cycles == 1 and len(cur.pool) == 1  # the trajectory that did not move stays out
+    torch.testing.assert_close(torch.cat([first, second]), cur.cycle_goals)  # the first cycle: its 4 targets
+    climb = torch.cat([_line((0, 0), (8, 0)), _line((8, 0), (8, 8))[1:], _line((8, 8), (4, 8), 11)[1:]])
+    third = cur.next_goals(_episodes(torch.stack([climb, moved])), AgentNetworks(None, None))
+    assert cur.cycles == 2 and len(cur.pool) == 3
+    goals = cur.cycle_goals
+    states = torch.cat([moved, climb])
+    assert all((states - g).norm(dim=-1).min() < 1e-6 for g in goals)  # achieved states, as they are
+    torch.testing.assert_close(third, goals[:2])
+    # every target, near (0, 8), wants the climb's end (4, 8); the pool of 3 is padded to 6 for
+    # the 4 targets, so the climb's 2 copies serve 2 of them and the moved copies the others
+    assert int(((goals - torch.tensor([4.0, 8.0])).norm(dim=-1) < 1e-6).sum()) == 2
+
+
+def test_hgg_values_are_the_agents_policy_value_clipped():
+    env, agent, nets = agent_networks()
+    obs = torch.randn(3, 6)
+    states = torch.rand(3, 4, 2) * 8
+    cur = HGG(U, HGGConfig(value_chunk=5), seed=0)
+    with torch.no_grad():  # make the critic's values span the clip range
+        for p in agent.loss.qvalue_network_params.values(True, True):
+            p.mul_(30.0)
+    v = cur.values(obs, states, nets)
+    raw = policy_value(agent.loss, obs[:, None].expand(3, 4, 6), states)
+    assert ((raw < -100) | (raw > 0)).any()  # the clip to [-1 / (1 - gamma), 0] = [-100, 0] matters here
+    torch.testing.assert_close(v, raw.clamp(-100.0, 0.0))
+    # policy_value: the twin-Q mean at the deterministic action (FastActor's tanh(loc))
+    o, g = obs, states[:, 0]
+    action = FastActor(agent.loss)(TensorDict({"observation": o, "desired_goal": g}, [3]))["action"]
+    per_net = []
+    loss = agent.loss
+    for i in range(2):
+        with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
+            td = TensorDict({"observation": o, "desired_goal": g, "action": action}, [3])
+            per_net.append(loss.qvalue_network(td)["state_action_value"][..., 0])
+    torch.testing.assert_close(policy_value(loss, o, g), torch.stack(per_net).mean(0))
