@@ -14,6 +14,7 @@ from pidcrl.agent import AIMConfig, SACConfig, make_aim, make_her_replay_buffer,
 from pidcrl.batches import STORED_KEYS, training_batches
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.curricula import AgentNetworks, free_space_goals, make_curriculum
+from pidcrl.curricula.alp_gmm import ALPGMM, ALPGMMConfig, absolute_learning_progress
 from pidcrl.curricula.hgg import HGG, HGGConfig, match_goals
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
@@ -146,3 +147,68 @@ def test_hgg_values_are_the_agents_policy_value_clipped():
             td = TensorDict({"observation": o, "desired_goal": g, "action": action}, [3])
             per_net.append(loss.qvalue_network(td)["state_action_value"][..., 0])
     torch.testing.assert_close(policy_value(loss, o, g), torch.stack(per_net).mean(0))
+
+
+# -------------------------------------------------------------------------------- ALP-GMM
+def test_alp_is_the_outcome_change_from_the_nearest_earlier_goal():
+    earlier = torch.tensor([[0.0, 0.0], [5.0, 5.0]])
+    goals = torch.tensor([[0.1, 0.0], [5.0, 5.2], [0.2, 0.0]])
+    alp = absolute_learning_progress(goals, torch.tensor([1.0, 1.0, 0.0]), earlier, torch.tensor([0.0, 1.0]))
+    # (0.1, 0) vs (0, 0): 1 - 0; (5, 5.2) vs (5, 5): 0; (0.2, 0) vs the batch's own (0.1, 0): |0 - 1|
+    assert alp.tolist() == [1.0, 0.0, 1.0]
+    first = absolute_learning_progress(goals[:2], torch.tensor([1.0, 0.0]), torch.zeros(0, 2), torch.zeros(0))
+    assert first.tolist() == [0.0, 1.0]  # nothing earlier than the very first episode
+
+
+def _two_components(alp_low, alp_high):
+    cov = torch.diag(torch.tensor([0.1, 0.1, 0.01], dtype=torch.float64))
+    return {"weights": torch.tensor([0.5, 0.5], dtype=torch.float64),
+            "means": torch.tensor([[2.0, 0.0, alp_high], [8.0, 8.0, alp_low]], dtype=torch.float64),
+            "covariances": torch.stack([cov, cov]), "aic": torch.tensor(0.0)}
+
+
+def _near(goals, point, radius=1.5):
+    return float(((goals - torch.tensor(point)).norm(dim=-1) < radius).float().mean())
+
+
+def test_alp_gmm_sampling_favours_the_high_alp_component_and_mixes_in_uniform_goals():
+    cur = ALPGMM(U, ALPGMMConfig(random_share=0.0), seed=0)
+    cur.gmm = _two_components(0.1, 0.9)
+    goals = cur.sample(4000)
+    assert 0.87 < _near(goals, (2.0, 0.0)) < 0.93 and 0.07 < _near(goals, (8.0, 8.0)) < 0.13  # 0.9 : 0.1
+    cur.gmm = _two_components(0.0, 0.0)  # no progress anywhere: any component
+    assert 0.45 < _near(cur.sample(4000), (2.0, 0.0)) < 0.55
+    mixed = ALPGMM(U, ALPGMMConfig(random_share=0.2), seed=0)
+    mixed.gmm = _two_components(0.0, 1.0)
+    goals = mixed.sample(4000)
+    far = (goals - torch.tensor([2.0, 0.0])).norm(dim=-1) > 1.5
+    assert 0.17 < float(far.float().mean()) < 0.23  # the uniform share (nearly all of it away from (2, 0))
+    assert U.in_bounds(goals.numpy()).all()
+
+
+def test_alp_gmm_fit_finds_where_the_learning_progress_is():
+    cur = ALPGMM(U, ALPGMMConfig(fit_every=120, window=120, random_share=0.0), seed=0)
+    g = torch.Generator().manual_seed(0)
+    learning = torch.tensor([1.0, 1.0]) + 0.3 * torch.randn(60, 2, generator=g)
+    mastered = torch.tensor([7.0, 7.0]) + 0.3 * torch.randn(60, 2, generator=g)
+    outcomes = torch.randint(2, (60,), generator=g).float()  # success changes from goal to goal: ALP
+    goals = torch.stack([learning, mastered], 1).reshape(-1, 2)  # interleaved
+    results = torch.stack([outcomes, torch.ones(60)], 1).reshape(-1)
+    for k in range(0, 120, 10):
+        assert cur.gmm is None  # uniform until the first fit
+        cur.observe(goals[k:k + 10], results[k:k + 10])
+    assert cur.fits == 1 and len(cur.gmm["weights"]) >= 2
+    sampled = cur.sample(2000)
+    assert _near(sampled, (1.0, 1.0)) > 0.8 and _near(sampled, (7.0, 7.0)) < 0.1
+
+
+def test_alp_gmm_refits_every_fit_every_episodes_and_starts_uniform():
+    cur = ALPGMM(U, ALPGMMConfig(fit_every=4, window=4, max_components=3), seed=0)
+    first = cur.initial_goals(3)
+    assert not torch.equal(first[0], first[1]) and not (first == torch.tensor(U.goal)).all(-1).any()
+    paths = torch.stack([_line((0, 0), (e, 0)) for e in (1.0, 2.0, 3.0)])
+    fits = []
+    for _ in range(4):
+        cur.next_goals(_episodes(paths, success=[True, False, True]), None)
+        fits.append(cur.fits)
+    assert fits == [0, 1, 2, 3]  # 3, 6, 9, 12 episodes seen: one fit per multiple of 4 crossed

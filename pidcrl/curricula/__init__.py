@@ -1,6 +1,7 @@
 """Goal curricula behind one interface: none, the teacher (OUTPACE), PIDCRL and the paper's
-baselines HGG."""
+baselines HGG and ALP-GMM."""
 
+from pidcrl.curricula.alp_gmm import ALPGMM, ALPGMMConfig
 from pidcrl.curricula.base import (AgentNetworks, Curriculum, NoCurriculum, episode_outcomes, episode_positions,
                                    free_space_goals, uniform_goals)
 from pidcrl.curricula.hgg import HGG, HGGConfig
@@ -8,7 +9,7 @@ from pidcrl.curricula.outpace import OUTPACE, KernelGoalClassifier, OutpaceConfi
 from pidcrl.curricula.pidcrl import PIDCRL, PIDCRLConfig, shipped_checkpoint
 
 __all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "OUTPACE", "OutpaceConfig", "KernelGoalClassifier",
-           "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "HGG", "HGGConfig",
+           "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "HGG", "HGGConfig", "ALPGMM", "ALPGMMConfig",
            "candidate_states", "episode_positions", "episode_outcomes",
            "free_space_goals", "uniform_goals", "make_curriculum", "register_curriculum", "CURRICULA"]
 
@@ -29,6 +30,7 @@ register_curriculum("none", NoCurriculum)
 register_curriculum("outpace", OUTPACE, config="outpace")
 register_curriculum("pidcrl", PIDCRL, config="pidcrl")
 register_curriculum("hgg", HGG, config="hgg")
+register_curriculum("alp_gmm", ALPGMM, config="alp_gmm")
 
 
 def make_curriculum(name: str, spec, *, seed: int = 0, **settings) -> Curriculum:
