@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
-from pidcrl.curricula import (CURRICULA, ALPGMMConfig, HGGConfig, OutpaceConfig, PIDCRLConfig)
+from pidcrl.curricula import (CURRICULA, ALPGMMConfig, HGGConfig, OutpaceConfig, PIDCRLConfig,
+                              VDSConfig)
 from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.mazes import get_maze
 from pidcrl.overrides import AT_LEAST_ONE, NON_NEGATIVE, SEED, ConfigError, Range, apply_overrides, check_numbers, config_from_dict
@@ -26,7 +27,7 @@ class TrainConfig:
     Attributes:
         maze: registered maze name.
         curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"``, ``"pidcrl"``,
-            ``"hgg"``, ``"alp_gmm"`` (or another registered one).
+            ``"hgg"``, ``"alp_gmm"``, ``"vds"`` (or another registered one).
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one
@@ -61,6 +62,7 @@ class TrainConfig:
         pidcrl: PIDCRL settings (used when ``curriculum="pidcrl"``).
         hgg: HGG settings (``curriculum="hgg"``).
         alp_gmm: ALP-GMM settings (``curriculum="alp_gmm"``).
+        vds: VDS settings (``curriculum="vds"``).
     """
 
     maze: str = "PointUMaze"
@@ -87,6 +89,7 @@ class TrainConfig:
     pidcrl: PIDCRLConfig = field(default_factory=PIDCRLConfig)
     hgg: HGGConfig = field(default_factory=HGGConfig)
     alp_gmm: ALPGMMConfig = field(default_factory=ALPGMMConfig)
+    vds: VDSConfig = field(default_factory=VDSConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""

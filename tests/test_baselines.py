@@ -16,6 +16,7 @@ from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.curricula import AgentNetworks, free_space_goals, make_curriculum
 from pidcrl.curricula.alp_gmm import ALPGMM, ALPGMMConfig, absolute_learning_progress
 from pidcrl.curricula.hgg import HGG, HGGConfig, match_goals
+from pidcrl.curricula.vds import VDS, VDSConfig, disagreement_probs
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import FastActor
@@ -212,3 +213,100 @@ def test_alp_gmm_refits_every_fit_every_episodes_and_starts_uniform():
         cur.next_goals(_episodes(paths, success=[True, False, True]), None)
         fits.append(cur.fits)
     assert fits == [0, 1, 2, 3]  # 3, 6, 9, 12 episodes seen: one fit per multiple of 4 crossed
+
+
+# ------------------------------------------------------------------------------------ VDS
+def test_disagreement_probs_are_the_normalised_ensemble_std():
+    values = torch.tensor([[[1.0, 0.0, 2.0, 5.0]], [[1.0, 2.0, -2.0, 5.0]], [[1.0, 1.0, 0.0, 5.0]]])
+    std = values.std(0, correction=0)[0]
+    torch.testing.assert_close(disagreement_probs(values)[0], std / std.sum())
+    assert disagreement_probs(values)[0, 0] == 0 and disagreement_probs(values)[0, 3] == 0
+    torch.testing.assert_close(disagreement_probs(torch.ones(3, 2, 4)), torch.full((2, 4), 0.25))
+
+
+class _RightSideDisagreement(VDS):
+    """An ensemble whose members agree everywhere except right of x = 6, where they disagree
+    more the further right the candidate is."""
+
+    def values(self, start_obs, candidates, networks):
+        spread = (candidates[:, 0] - 6.0).clamp_min(0)
+        members = torch.stack([-spread, torch.zeros_like(spread), spread])  # [E, C]
+        return members[:, None].expand(3, start_obs.shape[0], -1)
+
+
+def test_vds_favours_goals_where_the_ensemble_disagrees():
+    cur = _RightSideDisagreement(U, VDSConfig(candidates=500), seed=0)
+    goals = torch.cat([cur.next_goals(_episodes(torch.zeros(4, 3, 2)), None) for _ in range(50)])
+    assert (goals[:, 0] > 6.0).all()  # no disagreement elsewhere: never picked
+    assert U.is_free(goals.numpy(), margin=U.agent_radius - 1e-6).all()
+    # more disagreement further right: uniform picks right of x = 6 would average about 7.8, picks
+    # in proportion to x - 6 about 8.4
+    assert float(goals[:, 0].mean()) > 8.1
+
+
+def test_free_space_goals_cover_the_free_space_uniformly():
+    goals = free_space_goals(U, 20000, generator=torch.Generator().manual_seed(0))
+    assert U.is_free(goals.numpy(), margin=U.agent_radius - 1e-6).all() and U.in_bounds(goals.numpy()).all()
+    boxes = torch.as_tensor(U.free_boxes(margin=U.agent_radius))
+    area = ((boxes[:, 1] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 2]))
+    inside = ((goals[:, None, 0] >= boxes[:, 0]) & (goals[:, None, 0] <= boxes[:, 1])
+              & (goals[:, None, 1] >= boxes[:, 2]) & (goals[:, None, 1] <= boxes[:, 3])).float().mean(0)
+    torch.testing.assert_close(inside.double(), area / area.sum(), atol=0.01, rtol=0)
+
+
+def test_vds_values_are_each_members_q_at_the_policys_action():
+    env, agent, nets = agent_networks()
+    cur = VDS(U, VDSConfig(hidden=(8,)), seed=0)
+    start, cands = torch.randn(2, 6), torch.rand(5, 2) * 8
+    values = cur.values(start, cands, nets)
+    assert values.shape == (3, 2, 5)
+    obs, goals = start[:, None].expand(2, 5, 6), cands[None].expand(2, 5, 2)
+    action = FastActor(agent.loss)(TensorDict({"observation": obs, "desired_goal": goals}, [2, 5]))["action"]
+    for e in range(3):
+        params = {k: v[e] for k, v in cur.q.params.items()}
+        torch.testing.assert_close(values[e], functional_call(cur.q.base, params, (obs, goals, action))[..., 0])
+    assert (values.std(0) > 0).all()  # independently initialised members
+
+
+def test_vds_ensemble_learns_each_members_slice_of_the_agents_batch():
+    env, agent, nets = agent_networks()
+    cur = VDS(U, VDSConfig(hidden=(32,), lr=1e-2, target_every=1000), seed=0)
+    m = 20
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({"observation": torch.randn(3 * m, 6, generator=g), "desired_goal": torch.rand(3 * m, 2, generator=g) * 8,
+                        "action": torch.rand(3 * m, 2, generator=g) * 2 - 1,
+                        ("next", "observation"): torch.randn(3 * m, 6, generator=g),
+                        ("next", "reward"): torch.tensor([-1.0, -2.0, -3.0]).repeat_interleave(m)[:, None],
+                        ("next", "terminated"): torch.ones(3 * m, 1, dtype=torch.bool)}, [3 * m])
+    for _ in range(300):
+        cur.learn(batch, nets)
+    q = cur.q
+    assert cur.updates == 300
+    pred = q(batch["observation"].reshape(3, m, 6), batch["desired_goal"].reshape(3, m, 2),
+             batch["action"].reshape(3, m, 2))
+    # all transitions end: member e's target is its own slice's reward, -1, -2, -3
+    torch.testing.assert_close(pred.mean(-1), torch.tensor([-1.0, -2.0, -3.0]), atol=0.1, rtol=0)
+    # the targets have not moved (target_every=1000): the initial copies
+    fresh = VDS(U, VDSConfig(hidden=(32,)), seed=0)
+    fresh.learn(batch, nets)
+    for k in q.target:
+        torch.testing.assert_close(q.target[k], fresh.q.target[k])
+
+
+def test_vds_targets_step_every_target_every_updates_and_the_global_rng_is_left_alone():
+    env, agent, nets = agent_networks()
+    rb = make_her_replay_buffer(U, SACConfig())
+    with torch.no_grad():
+        rb.extend(env.rollout(50, agent.actor, break_when_any_done=False).select(*STORED_KEYS).reshape(-1))
+    batch = training_batches(rb, 1, batch_size=30, aim_loss=nets.aim_loss, success_threshold=0.5)[0]
+    state = torch.get_rng_state()
+    cur = VDS(U, VDSConfig(hidden=(8,), target_every=3), seed=0)
+    cur.learn(batch, nets)
+    assert torch.equal(torch.get_rng_state(), state)  # the ensemble is seeded from the curriculum's own seed
+    t0 = {k: v.clone() for k, v in cur.q.target.items()}
+    cur.learn(batch, nets)
+    assert all(torch.equal(cur.q.target[k], t0[k]) for k in t0)
+    cur.learn(batch, nets)  # the third update moves the targets by tau towards the members
+    expected = {k: t0[k] + 0.05 * (cur.q.params[k].detach() - t0[k]) for k in t0}
+    for k in t0:
+        torch.testing.assert_close(cur.q.target[k], expected[k])
