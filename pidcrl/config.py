@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
-from pidcrl.curricula import (CURRICULA, ALPGMMConfig, HGGConfig, OutpaceConfig, PIDCRLConfig,
+from pidcrl.curricula import (CURRICULA, ALPGMMConfig, GoalGANConfig, HGGConfig, OutpaceConfig, PIDCRLConfig,
                               VDSConfig)
 from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.mazes import get_maze
@@ -27,7 +27,7 @@ class TrainConfig:
     Attributes:
         maze: registered maze name.
         curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"``, ``"pidcrl"``,
-            ``"hgg"``, ``"alp_gmm"``, ``"vds"`` (or another registered one).
+            ``"hgg"``, ``"alp_gmm"``, ``"vds"``, ``"goal_gan"`` (or another registered one).
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one
@@ -63,6 +63,7 @@ class TrainConfig:
         hgg: HGG settings (``curriculum="hgg"``).
         alp_gmm: ALP-GMM settings (``curriculum="alp_gmm"``).
         vds: VDS settings (``curriculum="vds"``).
+        goal_gan: GoalGAN settings (``curriculum="goal_gan"``).
     """
 
     maze: str = "PointUMaze"
@@ -90,6 +91,7 @@ class TrainConfig:
     hgg: HGGConfig = field(default_factory=HGGConfig)
     alp_gmm: ALPGMMConfig = field(default_factory=ALPGMMConfig)
     vds: VDSConfig = field(default_factory=VDSConfig)
+    goal_gan: GoalGANConfig = field(default_factory=GoalGANConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""

@@ -15,6 +15,7 @@ from pidcrl.batches import STORED_KEYS, training_batches
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.curricula import AgentNetworks, free_space_goals, make_curriculum
 from pidcrl.curricula.alp_gmm import ALPGMM, ALPGMMConfig, absolute_learning_progress
+from pidcrl.curricula.goal_gan import LSGAN, GoalGAN, GoalGANConfig, success_labels
 from pidcrl.curricula.hgg import HGG, HGGConfig, match_goals
 from pidcrl.curricula.vds import VDS, VDSConfig, disagreement_probs
 from pidcrl.envs.torchrl_env import make_env
@@ -310,3 +311,64 @@ def test_vds_targets_step_every_target_every_updates_and_the_global_rng_is_left_
     expected = {k: t0[k] + 0.05 * (cur.q.params[k].detach() - t0[k]) for k in t0}
     for k in t0:
         torch.testing.assert_close(cur.q.target[k], expected[k])
+
+
+# -------------------------------------------------------------------------------- GoalGAN
+def test_success_labels_are_the_intermediate_success_of_nearby_attempts():
+    goals = torch.tensor([[0.0, 0.0], [5.0, 5.0], [9.0, 9.0], [0.0, 3.0]])
+    attempts = torch.tensor([[0.1, 0.0], [0.0, 0.4], [-0.3, 0.0], [5.0, 5.0], [0.0, 3.0], [0.0, 3.2]])
+    success = torch.tensor([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])
+    est, good = success_labels(goals, attempts, success, radius=0.5, r_min=0.1, r_max=0.9)
+    torch.testing.assert_close(est[[0, 1, 3]], torch.tensor([2 / 3, 1.0, 0.0], dtype=torch.float64))
+    assert torch.isnan(est[2]) and good.tolist() == [True, False, False, False]
+
+
+def test_lsgan_generates_the_goals_labelled_good():
+    cfg = GoalGANConfig(generator_hidden=(64, 64), discriminator_hidden=(64, 64), goal_noise=0.0)
+    gan = LSGAN(U, cfg, seed=0)
+    g = torch.Generator().manual_seed(0)
+    good = torch.tensor([8.0, 0.0]) + 0.5 * torch.randn(100, 2, generator=g)
+    bad = torch.tensor([0.0, 8.0]) + 0.5 * torch.randn(100, 2, generator=g)
+    goals = torch.cat([good, bad])
+    labels = torch.cat([torch.ones(100), torch.zeros(100)]).bool()
+    gan.train(goals, labels, 600, generator=g)
+    sampled = gan.sample(1000, generator=g)
+    assert _near(sampled, (8.0, 0.0), 2.5) > 0.6 and _near(sampled, (0.0, 8.0), 2.5) < 0.05
+    assert U.in_bounds(sampled.numpy()).all()
+
+
+def test_goal_gan_iterations_mix_new_and_replayed_goals_and_label_after_every_attempt():
+    cfg = GoalGANConfig(new_goals=4, old_goals=2, gan_iters=3, generator_hidden=(8,), discriminator_hidden=(8,),
+                        replay_distance=0.3)
+    cur = GoalGAN(U, cfg, seed=0)
+    torch.testing.assert_close(cur.initial_goals(1), torch.tensor([U.goal]))
+    path = _line((0, 0), (4, 0))
+    first = cur.next_goals(_episodes(path[None]), None)  # pretraining on the reached states, then iteration 1
+    assert cur.pretrained and cur.iterations == 0 and len(cur.iteration_goals) == 4  # nothing to replay yet
+    handed = [first]
+    for _ in range(3):
+        handed.append(cur.next_goals(_episodes(path[None], success=[True]), None))
+    assert torch.equal(torch.cat(handed), cur.iteration_goals) and cur.iterations == 0
+    cur.replay = torch.tensor([[1.0, 1.0], [2.0, 2.0]])  # earlier good goals
+    cur.next_goals(_episodes(path[None], success=[False]), None)  # the last attempt: label, train, next iteration
+    assert cur.iterations == 1 and len(cur.iteration_goals) == 6
+    replayed = (cur.iteration_goals[:, None] - cur.replay[None]).norm(dim=-1).min(-1).values < 1e-6
+    assert int(replayed.sum()) == 2  # 1/3 replayed, 2/3 generated
+    cur.add_to_replay(torch.tensor([[1.1, 1.0], [5.0, 5.0], [5.2, 5.0], [6.0, 5.0]]))
+    torch.testing.assert_close(cur.replay, torch.tensor([[1.0, 1.0], [2.0, 2.0], [5.0, 5.0], [6.0, 5.0]]))
+
+
+def test_goal_gan_trains_on_the_iterations_labels(monkeypatch):
+    cfg = GoalGANConfig(new_goals=2, old_goals=0, gan_iters=1, generator_hidden=(8,), discriminator_hidden=(8,),
+                        label_radius=0.0)
+    cur = GoalGAN(U, cfg, seed=0)
+    cur.next_goals(_episodes(torch.zeros(1, 3, 2)), None)
+    seen = []
+    monkeypatch.setattr(cur.gan, "train", lambda goals, labels, iters, generator: seen.append((goals, labels)))
+    goals = cur.iteration_goals.clone()
+    for ok in (True, False):  # one success and one failure at each goal's single attempt
+        cur.next_goals(_episodes(torch.zeros(1, 3, 2), success=[ok]), None)
+    # the attempts were at the iteration's two goals: success 1.0 and 0.0, neither intermediate
+    (trained, labels), = seen
+    torch.testing.assert_close(trained, goals)
+    assert labels.tolist() == [False, False] and cur.good_share == 0.0

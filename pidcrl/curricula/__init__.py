@@ -1,9 +1,10 @@
 """Goal curricula behind one interface: none, the teacher (OUTPACE), PIDCRL and the paper's
-baselines HGG, ALP-GMM and VDS."""
+baselines HGG, ALP-GMM, VDS and GoalGAN."""
 
 from pidcrl.curricula.alp_gmm import ALPGMM, ALPGMMConfig
 from pidcrl.curricula.base import (AgentNetworks, Curriculum, NoCurriculum, episode_outcomes, episode_positions,
                                    free_space_goals, uniform_goals)
+from pidcrl.curricula.goal_gan import GoalGAN, GoalGANConfig
 from pidcrl.curricula.hgg import HGG, HGGConfig
 from pidcrl.curricula.outpace import OUTPACE, KernelGoalClassifier, OutpaceConfig, candidate_states
 from pidcrl.curricula.pidcrl import PIDCRL, PIDCRLConfig, shipped_checkpoint
@@ -11,7 +12,7 @@ from pidcrl.curricula.vds import VDS, VDSConfig
 
 __all__ = ["AgentNetworks", "Curriculum", "NoCurriculum", "OUTPACE", "OutpaceConfig", "KernelGoalClassifier",
            "PIDCRL", "PIDCRLConfig", "shipped_checkpoint", "HGG", "HGGConfig", "ALPGMM", "ALPGMMConfig", "VDS",
-           "VDSConfig", "candidate_states", "episode_positions", "episode_outcomes",
+           "VDSConfig", "GoalGAN", "GoalGANConfig", "candidate_states", "episode_positions", "episode_outcomes",
            "free_space_goals", "uniform_goals", "make_curriculum", "register_curriculum", "CURRICULA"]
 
 #: Registered curricula: name -> (class, the TrainConfig section holding its settings or None).
@@ -33,6 +34,7 @@ register_curriculum("pidcrl", PIDCRL, config="pidcrl")
 register_curriculum("hgg", HGG, config="hgg")
 register_curriculum("alp_gmm", ALPGMM, config="alp_gmm")
 register_curriculum("vds", VDS, config="vds")
+register_curriculum("goal_gan", GoalGAN, config="goal_gan")
 
 
 def make_curriculum(name: str, spec, *, seed: int = 0, **settings) -> Curriculum:
