@@ -372,3 +372,66 @@ def test_goal_gan_trains_on_the_iterations_labels(monkeypatch):
     (trained, labels), = seen
     torch.testing.assert_close(trained, goals)
     assert labels.tolist() == [False, False] and cur.good_share == 0.0
+
+
+# ------------------------------------------------------------------------- resume, config
+def _make(name):
+    # small enough to cycle, refit, step the targets and replay goals within 8 batches; the
+    # resume (after the 4th) falls where the state carried over is used before it is renewed
+    small = {"hgg": HGGConfig(episodes=3, pool_size=5),
+             "alp_gmm": ALPGMMConfig(fit_every=4, window=8, max_components=3),
+             "vds": VDSConfig(hidden=(8,), candidates=50, target_every=2),
+             "goal_gan": GoalGANConfig(new_goals=2, old_goals=1, gan_iters=4, generator_hidden=(8,),
+                                       discriminator_hidden=(8,), r_min=0.0, r_max=1.0, label_radius=20.0)}
+    torch.manual_seed(0)  # as train() seeds torch before building the curriculum
+    return make_curriculum(name, U, seed=0, **{name: small[name]})
+
+
+@pytest.mark.parametrize("name", ["hgg", "alp_gmm", "vds", "goal_gan"])
+def test_state_dict_resumes_bit_for_bit(name):
+    """A resumed curriculum (its state through a file into a fresh instance) proposes the goals
+    of an uninterrupted one, its networks trained on the same batches included."""
+    env, agent, nets = agent_networks()
+    with torch.no_grad():
+        rollouts = [env.rollout(30, agent.actor, break_when_any_done=False) for _ in range(8)]
+    rb = make_her_replay_buffer(U, SACConfig())
+    rb.extend(torch.cat([r.select(*STORED_KEYS).reshape(-1) for r in rollouts]))
+    batches = training_batches(rb, 16, batch_size=24, aim_loss=nets.aim_loss, success_threshold=0.5)
+
+    def step(cur, i):
+        for b in batches[2 * i:2 * i + 2]:
+            cur.learn(b, nets)
+        return cur.next_goals(rollouts[i], nets)
+
+    reference = _make(name)
+    reference.initial_goals(2)
+    expected = [step(reference, i) for i in range(8)]
+    interrupted = _make(name)
+    interrupted.initial_goals(2)
+    for i in range(4):
+        step(interrupted, i)
+    buf = io.BytesIO()
+    torch.save(interrupted.state_dict(), buf)
+    buf.seek(0)
+    resumed = _make(name)
+    resumed.initial_goals(2)  # train() does this before loading the checkpoint
+    resumed.load_state_dict(torch.load(buf, weights_only=False))
+    for i in range(4, 8):
+        assert torch.equal(step(resumed, i), expected[i]), i
+    assert resumed.stats() == reference.stats()
+
+
+def test_configs_refuse_what_a_user_can_get_wrong():
+    cases = {"alp_gmm.min_components=12": "alp_gmm.min_components=12 exceeds alp_gmm.max_components=10",
+             "alp_gmm.window=1": r"alp_gmm.window must be an integer >= 2",
+             "vds.ensemble=1": r"vds.ensemble must be an integer >= 2, got 1",
+             "goal_gan.r_min=0.95": "goal_gan.r_min=0.95 exceeds goal_gan.r_max=0.9",
+             "goal_gan.a=1": "goal_gan.a and goal_gan.b are both 1.0",
+             "hgg.lipschitz=0": r"hgg.lipschitz must be a finite number > 0, got 0.0",
+             "curriculum=hg": "unknown curriculum 'hg'. Did you mean 'hgg'?"}
+    for override, message in cases.items():
+        with pytest.raises(ConfigError, match=message):
+            apply_overrides(TrainConfig(), [override]).validate()
+    for name in ("hgg", "alp_gmm", "vds", "goal_gan"):
+        TrainConfig(curriculum=name).validate()
+    assert isinstance(make_curriculum("hgg", U), HGG) and isinstance(make_curriculum("goal_gan", U), GoalGAN)

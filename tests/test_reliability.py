@@ -324,6 +324,35 @@ def test_pidcrl_run_resumes_like_one_long_run(tmp_path):
     assert curves_without_dataset(tmp_path / "short") == curves_without_dataset(tmp_path / "long")
 
 
+# The baselines of issue 20, small enough to cycle (HGG), refit (ALP-GMM), train the ensemble
+# (VDS, on the SAC batches after step 200) and end GAN iterations (GoalGAN) within 400 steps.
+BASELINES = {"hgg": ["hgg.episodes=2"],
+             "alp_gmm": ["alp_gmm.fit_every=2", "alp_gmm.window=2", "alp_gmm.max_components=2"],
+             "vds": ["vds.hidden=16,16", "vds.candidates=50", "vds.target_every=5"],
+             "goal_gan": ["goal_gan.new_goals=1", "goal_gan.old_goals=1", "goal_gan.gan_iters=5",
+                          "goal_gan.generator_hidden=16,16", "goal_gan.discriminator_hidden=16,16"]}
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baseline_run_resumes_like_one_long_run_and_reports_its_goals(tmp_path, name):
+    """Each baseline's state (pools, mixtures, ensemble and its optimiser, GAN) is part of the
+    checkpoint; its goals reach ``curriculum.csv`` and the report's goal picture."""
+    from pidcrl.report import write_report
+
+    extra = [f"curriculum={name}", "record=false", "checkpoint_every=200", *BASELINES[name]]
+    train(run_config("total_steps=200", *extra), tmp_path / "short", progress=False)
+    train(run_config("total_steps=400", *extra), tmp_path / "short", resume=True, progress=False)
+    train(run_config("total_steps=400", *extra), tmp_path / "long", progress=False)
+    assert curves_without_dataset(tmp_path / "short") == curves_without_dataset(tmp_path / "long")
+    rows = (tmp_path / "long" / "curriculum.csv").read_text().splitlines()[1:]
+    goals = {tuple(r.split(",")[2:4]) for r in rows}
+    assert len(rows) == 4 and len(goals) > 1  # every episode's goal, and the curriculum moved it
+    write_report({name: tmp_path / "long"}, tmp_path / "report")
+    assert (tmp_path / "report" / f"goals_{name}.png").stat().st_size > 0
+    summary = json.loads((tmp_path / "long" / "summary.json").read_text())
+    assert summary["curriculum_stats"]
+
+
 # ------------------------------------------- a failed start writes nothing (issue 16)
 # A tiny PIDCRL run: two episodes, no updates, one evaluation episode, two candidates.
 START = ["--steps", "200", "--no-progress"] + [a for item in (
