@@ -7,12 +7,15 @@ Phases, each writing under one root folder (default ``runs/<maze>``)::
     pidcrl    PIDCRL with that model (else the shipped one) -> <root>/pidcrl-<selector>/seed<n>
     outpace   OUTPACE without recording (the baseline)     -> <root>/outpace/seed<n>
     none      no curriculum                                -> <root>/none/seed<n>
+    hgg, alp_gmm, vds, goal_gan (every other registered curriculum): that curriculum
+                                                           -> <root>/<name>/seed<n>
     report    curves, steps-to-success table, goal picture -> <root>/report
     pipeline  teacher -> palette -> pidcrl -> report, skipping each phase whose output exists
               and resuming an interrupted one from its last checkpoint
 
 A single phase refuses to replace an existing run unless ``--overwrite`` is given; ``--resume``
-continues interrupted runs from their last checkpoint.
+continues interrupted runs from their last checkpoint. An RL phase given ``--set curriculum=NAME``
+runs that curriculum and files it under ``<root>/<NAME>`` (PIDCRL: ``pidcrl-<selector>``).
 """
 
 from __future__ import annotations
@@ -27,9 +30,16 @@ from pidcrl.config import TrainConfig
 from pidcrl.overrides import ConfigError, apply_overrides
 from pidcrl.palette.model import PaletteConfig
 
-__all__ = ["Recipe", "run_recipe", "PHASES"]
+__all__ = ["Recipe", "run_recipe", "run_folder", "phases", "PHASES"]
 
 PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report")
+
+
+def phases() -> tuple[str, ...]:
+    """:data:`PHASES` and one phase per other registered curriculum (``hgg``, ``alp_gmm``, ...)."""
+    from pidcrl.curricula import CURRICULA
+
+    return PHASES + tuple(name for name in CURRICULA if name not in PHASES)
 
 
 @dataclass
@@ -66,7 +76,7 @@ class Recipe:
 
 def _parser(description: str | None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("phase", nargs="?", choices=PHASES, default="pidcrl", help="which phase to run (default: %(default)s)")
+    p.add_argument("phase", nargs="?", choices=phases(), default="pidcrl", help="which phase to run (default: %(default)s)")
     p.add_argument("--out", type=Path, help="root folder of the recipe's runs (default runs/<maze>)")
     p.add_argument("--steps", type=int, help="environment steps of the RL phases (total_steps)")
     p.add_argument("--seed", type=int, nargs="+", help="seeds of the RL phases (teacher: the recipe's teacher seed)")
@@ -93,8 +103,9 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
     cfgs = [recipe.train_config(curriculum, seed=seed, overrides=overrides, record=record, checkpoint=checkpoint)
             for seed in seeds]
     for seed, cfg in zip(seeds, cfgs):
-        # PIDCRL runs are filed by their selector: pidcrl-<selector>/seed<n>
-        run_dir = root / (folder or f"pidcrl-{cfg.pidcrl.selector}") / f"seed{seed}"
+        # a run is filed by its curriculum (also one set with --set curriculum=...), PIDCRL's by its
+        # selector: pidcrl-<selector>/seed<n>
+        run_dir = root / (folder or run_folder(cfg)) / f"seed{seed}"
         if skip_existing and (run_dir / "summary.json").exists():
             print(f"skip {run_dir} (done)")
             out.append(run_dir / "eval.csv")
@@ -105,6 +116,12 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
         out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
         print(f"wrote {out[-1]}")
     return out
+
+
+def run_folder(cfg: TrainConfig) -> str:
+    """The folder under a recipe's root that a run of ``cfg`` is filed in: its curriculum's name,
+    ``pidcrl-<selector>`` for PIDCRL."""
+    return f"pidcrl-{cfg.pidcrl.selector}" if cfg.curriculum == "pidcrl" else cfg.curriculum
 
 
 def _palette_phase(recipe: Recipe, args, root: Path, *, skip_existing=False) -> Path:
@@ -160,8 +177,8 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
                              record=True)
         if args.phase == "palette":
             return [_palette_phase(recipe, args, root)]
-        if args.phase in ("outpace", "none"):
-            return _rl_phase(recipe, args, root, args.phase, args.phase, seeds=seeds)
+        if args.phase in ("outpace", "none") or args.phase not in PHASES:  # a baseline: hgg, alp_gmm, vds, ...
+            return _rl_phase(recipe, args, root, args.phase, seeds=seeds)
         if args.phase == "report":
             return [_report(recipe, root)]
         own = root / "palette" / "palette.pt"

@@ -3,13 +3,15 @@
 Phases (the first positional argument; see ``pidcrl.recipe``): ``pidcrl`` (default: PIDCRL with
 the palette phase's model, else the Palette checkpoint shipped with pidcrl), ``pipeline``
 (teacher -> palette -> pidcrl -> report, skipping what exists), ``teacher`` (OUTPACE, recording
-the dataset), ``palette``, ``outpace``, ``none``, ``report``. Everything lands under
+the dataset), ``palette``, ``outpace``, ``none``, the baselines ``hgg``, ``alp_gmm``, ``vds`` and
+``goal_gan``, ``report``. Everything lands under
 ``runs/PointUMaze`` (``--out``)::
 
     python recipes/point_umaze.py                       # PIDCRL, 40k steps, seed 0
     python recipes/point_umaze.py pipeline --seed 0 1 2
     python recipes/point_umaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_umaze.py outpace --seed 0 1 2
+    python recipes/point_umaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on any RL phase
     python recipes/point_umaze.py none --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
 """
 

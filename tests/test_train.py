@@ -144,6 +144,22 @@ def test_recipe_pipeline_end_to_end(tmp_path):
         run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--seed", "1"))
 
 
+def test_recipe_runs_every_registered_curriculum_as_a_phase_or_with_set_curriculum(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
+    import point_umaze
+
+    root = tmp_path / "r"
+    run_recipe(point_umaze.RECIPE, recipe_argv("hgg", root, "--set", "hgg.episodes=2"))
+    assert json.loads((root / "hgg" / "seed0" / "config.json").read_text())["curriculum"] == "hgg"
+    # --set curriculum=NAME on another RL phase runs NAME and files it under NAME
+    run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--set", "curriculum=alp_gmm"))
+    assert json.loads((root / "alp_gmm" / "seed0" / "config.json").read_text())["curriculum"] == "alp_gmm"
+    assert not (root / "none").exists()
+    run_recipe(point_umaze.RECIPE, recipe_argv("report", root))
+    report = (root / "report" / "report.md").read_text()
+    assert "| hgg |" in report and "| alp_gmm |" in report and (root / "report" / "goals_hgg.png").exists()
+
+
 def test_recipe_phase_errors(tmp_path, capsys):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_nmaze
