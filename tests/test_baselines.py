@@ -9,6 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch.func import functional_call
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from pidcrl.agent import AIMConfig, SACConfig, make_aim, make_her_replay_buffer, make_sac_agent
 from pidcrl.batches import STORED_KEYS, training_batches
@@ -20,7 +21,6 @@ from pidcrl.curricula.hgg import HGG, HGGConfig, match_goals
 from pidcrl.curricula.vds import VDS, VDSConfig, disagreement_probs
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import get_maze
-from pidcrl.objectives import FastActor
 from pidcrl.transforms.goal_selection import policy_value
 
 U = get_maze("PointUMaze")
@@ -47,6 +47,14 @@ def agent_networks(num_envs=2):
     agent = make_sac_agent(env, U, SACConfig(hidden=(16, 16)))
     aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
     return env, agent, AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
+
+
+def _torchrl_action(loss, observation, goal):
+    """The deterministic action of torchrl's actor in the SAC loss (independent of the fast path)."""
+    td = TensorDict({"observation": observation, "desired_goal": goal}, observation.shape[:-1])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), \
+            loss.actor_network_params.to_module(loss.actor_network):
+        return loss.actor_network(td)["action"]
 
 
 # ------------------------------------------------------------------------------------ HGG
@@ -139,9 +147,9 @@ def test_hgg_values_are_the_agents_policy_value_clipped():
     raw = policy_value(agent.loss, obs[:, None].expand(3, 4, 6), states)
     assert ((raw < -100) | (raw > 0)).any()  # the clip to [-1 / (1 - gamma), 0] = [-100, 0] matters here
     torch.testing.assert_close(v, raw.clamp(-100.0, 0.0))
-    # policy_value: the twin-Q mean at the deterministic action (FastActor's tanh(loc))
+    # policy_value: the twin-Q mean at the deterministic action (the torchrl actor's tanh(loc))
     o, g = obs, states[:, 0]
-    action = FastActor(agent.loss)(TensorDict({"observation": o, "desired_goal": g}, [3]))["action"]
+    action = _torchrl_action(agent.loss, o, g)
     per_net = []
     loss = agent.loss
     for i in range(2):
@@ -262,7 +270,7 @@ def test_vds_values_are_each_members_q_at_the_policys_action():
     values = cur.values(start, cands, nets)
     assert values.shape == (3, 2, 5)
     obs, goals = start[:, None].expand(2, 5, 6), cands[None].expand(2, 5, 2)
-    action = FastActor(agent.loss)(TensorDict({"observation": obs, "desired_goal": goals}, [2, 5]))["action"]
+    action = _torchrl_action(agent.loss, obs, goals)
     for e in range(3):
         params = {k: v[e] for k, v in cur.q.params.items()}
         torch.testing.assert_close(values[e], functional_call(cur.q.base, params, (obs, goals, action))[..., 0])

@@ -110,7 +110,7 @@ class QEnsemble:
         self.params = params
         self.target = {k: v.detach().clone() for k, v in params.items()}
         self.base = copy.deepcopy(members[0]).to("meta")
-        self.optim = torch.optim.Adam(self.params.values(), lr=lr)
+        self.optim = torch.optim.Adam(self.params.values(), lr=lr, fused=True)
 
     def _call(self, params, o, g, a):
         return functional_call(self.base, params, (o, g, a))[..., 0]
