@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
-from pidcrl.curricula import CURRICULA, OutpaceConfig, PIDCRLConfig
+from pidcrl.curricula import (CURRICULA, ALPGMMConfig, GoalGANConfig, HGGConfig, OutpaceConfig, PIDCRLConfig,
+                              VDSConfig)
 from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.hardware import check_device
 from pidcrl.mazes import get_maze
@@ -26,7 +27,8 @@ class TrainConfig:
 
     Attributes:
         maze: registered maze name.
-        curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"`` or ``"pidcrl"``.
+        curriculum: ``"none"`` (aim straight at the final goal), ``"outpace"``, ``"pidcrl"``,
+            ``"hgg"``, ``"alp_gmm"``, ``"vds"``, ``"goal_gan"`` (or another registered one).
         seed: seed of torch, numpy and the envs.
         total_steps: environment steps of the run.
         num_envs: env copies collected together (episodes stay aligned: one batch is one
@@ -63,6 +65,10 @@ class TrainConfig:
         aim: AIM settings.
         outpace: OUTPACE settings (used when ``curriculum="outpace"``).
         pidcrl: PIDCRL settings (used when ``curriculum="pidcrl"``).
+        hgg: HGG settings (``curriculum="hgg"``).
+        alp_gmm: ALP-GMM settings (``curriculum="alp_gmm"``).
+        vds: VDS settings (``curriculum="vds"``).
+        goal_gan: GoalGAN settings (``curriculum="goal_gan"``).
     """
 
     maze: str = "PointUMaze"
@@ -88,6 +94,10 @@ class TrainConfig:
     aim: AIMConfig = field(default_factory=AIMConfig)
     outpace: OutpaceConfig = field(default_factory=OutpaceConfig)
     pidcrl: PIDCRLConfig = field(default_factory=PIDCRLConfig)
+    hgg: HGGConfig = field(default_factory=HGGConfig)
+    alp_gmm: ALPGMMConfig = field(default_factory=ALPGMMConfig)
+    vds: VDSConfig = field(default_factory=VDSConfig)
+    goal_gan: GoalGANConfig = field(default_factory=GoalGANConfig)
 
     def validate(self) -> "TrainConfig":
         """Checks values a user can get wrong; raises :class:`ConfigError` naming the fix."""
@@ -108,10 +118,9 @@ class TrainConfig:
             close = difflib.get_close_matches(self.curriculum, list(CURRICULA), n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"unknown curriculum {self.curriculum!r}.{hint} Known: {', '.join(CURRICULA)}")
-        self.agent.validate()
-        self.aim.validate()
-        self.outpace.validate()
-        self.pidcrl.validate()
+        for f in dataclasses.fields(self):  # every section: the agent, AIM and each curriculum's
+            if dataclasses.is_dataclass(section := getattr(self, f.name)):
+                section.validate()
         if self.curriculum == "pidcrl" and not self.pidcrl.checkpoint:
             try:
                 shipped_checkpoint(get_maze(self.maze))
@@ -121,6 +130,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def sections(self) -> dict[str, Any]:
+        """The nested settings by name (``agent``, ``aim``, ``outpace``, ``pidcrl``, ...): what
+        :func:`~pidcrl.curricula.make_curriculum` takes, each curriculum its own section."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if dataclasses.is_dataclass(getattr(self, f.name))}
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

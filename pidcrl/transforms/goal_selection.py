@@ -27,20 +27,24 @@ from __future__ import annotations
 
 import abc
 import inspect
+import weakref
 from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from pidcrl.mazes import MazeSpec, get_maze
+from pidcrl.objectives import FastActor
 
 __all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-           "SELECTORS", "register_selector", "make_selector", "twin_q_over_trajectory"]
+           "SELECTORS", "register_selector", "make_selector", "twin_q", "twin_q_over_trajectory", "deterministic_action",
+           "policy_value"]
 
 
 class GoalSelection(Transform, abc.ABC):
@@ -203,24 +207,68 @@ def _device_of(module, default: torch.device) -> torch.device:
     return default
 
 
-def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
-    """Mean over the twin Q-networks and over the episode's steps of ``Q(o_t, g, a_t)`` for every
-    candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
-    B, k = goals.shape[:2]
-    T = episode.shape[-1]
-    out_device, dev = goals.device, _device_of(sac_loss, goals.device)
-    episode, goals = episode.to(dev), goals.to(dev)  # one transfer to the networks' device, if any
-    obs = episode.get("observation")[:, None].expand(B, k, T, -1)
-    act = episode.get("action")[:, None].expand(B, k, T, -1)
-    g = goals[:, :, None].expand(B, k, T, 2).to(obs.dtype)
+def twin_q(sac_loss, observation: Tensor, goal: Tensor, action: Tensor) -> Tensor:
+    """Mean over the twin Q-networks of torchrl's ``SACLoss`` of ``Q(o, g, a)``: observations
+    ``[..., d_o]``, goals ``[..., 2]`` and actions ``[..., d_a]`` of one batch shape -> ``[...]``
+    (no gradient). The one place that calls the agent's critic outside its update: the inputs
+    move to the critic's device (a GPU's) and the values come back to the observations'."""
+    out, dev = observation.device, _device_of(sac_loss, observation.device)
+    observation, goal, action = observation.to(dev), goal.to(device=dev, dtype=observation.dtype), action.to(dev)
     net = sac_loss.qvalue_network
     params = sac_loss.qvalue_network_params
     qs = []
     with torch.no_grad():
         for i in range(params.shape[0]):
             with params[i].to_module(net):
-                qs.append(net.module(obs, g, act))
-    return torch.stack(qs).mean(0)[..., 0].mean(-1).to(out_device)
+                qs.append(net.module(observation, goal, action))
+    return torch.stack(qs).mean(0)[..., 0].to(out)
+
+
+_FAST_ACTORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # SACLoss -> FastActor, or None
+
+
+def deterministic_action(sac_loss, observation: Tensor, goal: Tensor) -> Tensor:
+    """The actor's deterministic action ``tanh(loc)`` for observations ``[..., d_o]`` and goals
+    ``[..., 2]`` of one batch shape (the action evaluation takes; no gradient). Computed by
+    :class:`~pidcrl.objectives.FastActor` (the same action on plain tensors, about 4x faster on
+    a SAC batch) when it supports the actor, else by the torchrl actor. Computed on the actor's
+    device; the actions come back to the observations'."""
+    out, dev = observation.device, _device_of(sac_loss, observation.device)
+    observation, goal = observation.to(dev), goal.to(dev)
+    batch = observation.shape[:-1]
+    td = TensorDict({"observation": observation.reshape(-1, observation.shape[-1]),
+                     "desired_goal": goal.to(observation.dtype).reshape(-1, goal.shape[-1])}, [batch.numel()])
+    if sac_loss not in _FAST_ACTORS:
+        try:
+            _FAST_ACTORS[sac_loss] = FastActor(sac_loss)
+        except (ValueError, AttributeError, TypeError):  # an actor the fast path does not implement
+            _FAST_ACTORS[sac_loss] = None
+    fast = _FAST_ACTORS[sac_loss]
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        if fast is not None:
+            action = fast(td).get("action")
+        else:
+            with sac_loss.actor_network_params.to_module(sac_loss.actor_network):
+                action = sac_loss.actor_network(td).get("action")
+    return action.reshape(*batch, -1).to(out)
+
+
+def policy_value(sac_loss, observation: Tensor, goal: Tensor) -> Tensor:
+    """``Q(o, pi(o, g), g)``, the twin-Q mean (:func:`twin_q`) at the actor's deterministic action
+    (:func:`deterministic_action`): the agent's value of reaching ``g`` from ``o``. Observations
+    ``[..., d_o]`` and goals ``[..., 2]`` of one batch shape -> ``[...]``."""
+    return twin_q(sac_loss, observation, goal, deterministic_action(sac_loss, observation, goal))
+
+
+def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
+    """Mean over the twin Q-networks and over the episode's steps of ``Q(o_t, g, a_t)`` for every
+    candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
+    B, k = goals.shape[:2]
+    T = episode.shape[-1]
+    obs = episode.get("observation")[:, None].expand(B, k, T, -1)
+    act = episode.get("action")[:, None].expand(B, k, T, -1)
+    g = goals[:, :, None].expand(B, k, T, 2)
+    return twin_q(sac_loss, obs, g, act).mean(-1)
 
 
 class AIMSelection(ScoreSelection):
