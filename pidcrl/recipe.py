@@ -34,7 +34,7 @@ from pidcrl.palette.model import PaletteConfig
 
 __all__ = ["Recipe", "run_recipe", "run_folder", "phases", "PHASES"]
 
-PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report", "trainer")
+PHASES = ("pidcrl", "pipeline", "teacher", "palette", "outpace", "none", "report", "trainer", "sweep")
 
 
 def phases() -> tuple[str, ...]:
@@ -92,7 +92,41 @@ def _parser(description: str | None) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue interrupted RL runs from their last checkpoint "
                    "(runs without one start afresh; `pipeline` always does this)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    sweep = p.add_argument_group("sweep phase (methods x seeds over worker processes or Ray, see pidcrl.sweep)")
+    sweep.add_argument("--methods", nargs="+", default=["pidcrl", "outpace", "none"], metavar="CURRICULUM",
+                       help="the curricula to run (default: %(default)s); PIDCRL with the recipe's model")
+    sweep.add_argument("--workers", type=int, help="local worker processes (default: the number of cores)")
+    sweep.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                       help="run on a local Ray, or on the cluster at ADDRESS (pip install 'pidcrl[ray]')")
+    sweep.add_argument("--cpus-per-job", type=float, default=1, help="Ray: CPUs each run requests")
+    sweep.add_argument("--gpus-per-job", type=float, default=0, help="Ray: GPUs each run requests")
     return p
+
+
+def _sweep_phase(recipe: Recipe, args, root: Path, *, seeds, checkpoint: str) -> list[Path]:
+    """Every (method, seed) of the recipe as one job of :func:`pidcrl.sweep.run_sweep`, filed as
+    the RL phases file them (so the ``report`` phase reads them); then the recipe's report."""
+    from pidcrl.sweep import LocalPool, RayPool, SweepJob, run_sweep
+
+    overrides = list(args.overrides) + ([f"total_steps={args.steps}"] if args.steps is not None else [])
+    if not any(o.startswith("num_threads=") for o in overrides):
+        overrides.append("num_threads=1")  # one core per job
+    jobs = []
+    for method in args.methods:
+        for seed in seeds:  # every config is checked before the first job starts
+            cfg = recipe.train_config(method, seed=seed, overrides=overrides,
+                                      checkpoint=checkpoint if method == "pidcrl" else "")
+            jobs.append(SweepJob(cfg.to_dict(), str(root / run_folder(cfg) / f"seed{seed}"), run_folder(cfg)))
+    executor = (RayPool(address=args.ray or None, cpus_per_job=args.cpus_per_job, gpus_per_job=args.gpus_per_job)
+                if args.ray is not None else LocalPool(workers=args.workers))
+    result = run_sweep(jobs, executor=executor, report=False, progress=not args.no_progress)
+    print(f"sweep: {len(result.ran)} ran, {len(result.skipped)} already finished, {len(result.failed)} failed")
+    for name, why in result.failed.items():
+        print(f"  failed {name}: {why}")
+    if result.failed:
+        raise ConfigError(f"{len(result.failed)} sweep job(s) failed (their logs: {root}/<method>/seed<n>.log); "
+                          "fix the cause and run the same command again: finished jobs are skipped")
+    return [Path(j.run_dir) / "eval.csv" for j in jobs] + [_report(recipe, root)]
 
 
 def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | None = None, *, seeds, record=False,
@@ -195,6 +229,9 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
         if args.phase == "report":
             return [_report(recipe, root)]
         own = root / "palette" / "palette.pt"
+        if args.phase == "sweep":
+            return _sweep_phase(recipe, args, root, seeds=seeds,
+                                checkpoint=str(args.checkpoint or (own if own.exists() else "")))
         if args.phase in ("pidcrl", "trainer"):
             ckpt = str(args.checkpoint or (own if own.exists() else ""))
             return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds, checkpoint=ckpt,

@@ -165,3 +165,20 @@ def test_ray_runs_the_same_jobs(tmp_path):
     assert sorted(result.ran) == sorted(j.name for j in jobs) and not result.failed
     for job in jobs:
         assert curve(job.run_dir) == uninterrupted(job, tmp_path / "direct")
+
+
+def test_recipe_sweep_phase_files_runs_like_the_rl_phases(tmp_path, capsys):
+    from pidcrl.palette import PaletteConfig
+    from pidcrl.recipe import Recipe, run_recipe
+
+    recipe = Recipe(rl=TrainConfig(maze="PointUMaze"), palette=PaletteConfig())
+    argv = ["sweep", "--methods", "none", "outpace", "--seed", "0", "1", "--steps", "200", "--out", str(tmp_path),
+            "--workers", "2", "--no-progress"] + [a for o in [*TINY, *METHODS["outpace"][1:]] for a in ("--set", o)]
+    written = run_recipe(recipe, argv)
+    for method in ("none", "outpace"):
+        for seed in (0, 1):
+            run = tmp_path / method / f"seed{seed}"
+            assert TrainConfig.load(run / "config.json").curriculum == method and (run / "summary.json").is_file()
+    assert written[-1] == tmp_path / "report" / "report.md" and written[-1].is_file()
+    run_recipe(recipe, argv)  # again: every run is finished, nothing runs
+    assert "0 ran, 4 already finished" in capsys.readouterr().out
