@@ -136,6 +136,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_report.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL_A", "LABEL_B"),
                           help="rank-test two labels' steps to success 1.0 (Mann-Whitney U; repeatable)")
 
+    p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
+                               "between the results markers of its document",
+                               description="For each comparison of the manifest, `pidcrl report` into its folder; "
+                               "then the text between <!-- results:ID --> and <!-- /results:ID --> in the document "
+                               "becomes that comparison's tables (table1: the combined Table I).")
+    p_results.add_argument("manifest", nargs="?", type=Path, default=Path("docs/results/manifest.toml"),
+                           help="TOML manifest (default %(default)s; see pidcrl.results)")
+    p_results.add_argument("--markdown", type=Path, help="document to update instead of the manifest's markdown")
+
     p_sweep = sub.add_parser("sweep", help="a grid of maze x method x seed runs over worker processes (or Ray)",
                              description="Each job is an ordinary run directory <out>/<maze>/<method>/seed<n>: "
                              "a finished one is skipped, an interrupted one resumed; the sweep ends with a report "
@@ -195,6 +204,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return out
 
             print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare])}")
+        elif args.command == "results":
+            from pidcrl.results import write_results
+
+            for path in write_results(args.manifest, markdown=args.markdown):
+                shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
+                print(f"wrote {shown}" + (" and its figures" if path.name == "report.md" else ""))
         elif args.command == "sweep":
             return _sweep(args)
         elif args.command == "train":

@@ -16,7 +16,9 @@ from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, read_csv_columns
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
-           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "write_report"]
+           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "write_report", "report_tables"]
+
+GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
 
 
 def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | None:
@@ -152,6 +154,22 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
         plot_curriculum_goals(run / "curriculum.csv", spec, out / name, title=f"{label}: curriculum goals ({run.name})")
         pictures.append(f"![{label} curriculum goals]({name})")
     if pictures:
-        lines += ["", "Curriculum goals over the run (first seed of each method):", ""] + pictures
+        lines += ["", GOALS_CAPTION, ""] + pictures
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return out / "report.md"
+
+
+def report_tables(report_md: str | Path) -> str:
+    """The tables and statistics of a ``report.md`` that :func:`write_report` wrote: its text without
+    the heading, the figure lines and the goal pictures' caption (for pasting into other documents,
+    as ``pidcrl results`` does)."""
+    text = Path(report_md).read_text() if isinstance(report_md, Path) else report_md
+    kept = [line for line in text.splitlines()
+            if not line.startswith(("#", "![")) and line != GOALS_CAPTION]
+    out: list[str] = []
+    for line in kept:  # no leading, trailing or repeated blank lines
+        if line.strip() or (out and out[-1].strip()):
+            out.append(line)
+    while out and not out[-1].strip():
+        out.pop()
+    return "\n".join(out)

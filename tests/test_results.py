@@ -1,0 +1,134 @@
+"""`pidcrl results`: every report of a manifest and the document's result blocks, from run directories."""
+
+import csv
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from pidcrl.cli import main
+from pidcrl.results import ResultsError, load_manifest, table1, update_markdown
+from pidcrl.train import CURRICULUM_COLUMNS, EVAL_COLUMNS
+
+ROOT = Path(__file__).parents[1]
+
+# method -> per seed, the success rate of each evaluation (every 1,000 steps)
+CURVES = {"A": [[0, 1, 1, 1], [0, 0, 0, 1]],      # first 1.0 at 2,000 and 4,000: 3,000 +- 1,000
+          "B": [[0, 0, 1, 1], [0, 0.5, 0.5, 0.5]]}  # 3,000 and never
+
+PROSE_BEFORE = "# Results\n\nSome prose that `pidcrl results` must keep.\n\n"
+PROSE_MIDDLE = "\n\nMore prose, with a table of its own:\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n"
+PROSE_AFTER = "\n\nThe end.\n"
+
+
+def _run_dir(path: Path, curve, *, summary=None):
+    path.mkdir(parents=True)
+    with open(path / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EVAL_COLUMNS)
+        for i, s in enumerate(curve):
+            w.writerow([1000 * (i + 1), s, 1.0, 100, 0.0, 10.0 * (i + 1)])
+    with open(path / "curriculum.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CURRICULUM_COLUMNS)
+        for step in range(100, 4100, 100):
+            w.writerow([step, 0, step / 800, 0.0, 0])
+    (path / "config.json").write_text(json.dumps({"maze": "PointUMaze", "curriculum": "none"}))
+    if summary:
+        (path / "summary.json").write_text(json.dumps(summary))
+
+
+def _fixture(tmp_path: Path, *, groups=None, marker="cmp") -> tuple[Path, Path]:
+    for method, curves in CURVES.items():
+        for seed, curve in enumerate(curves):
+            summary = {"wall_time_s": 40.0, "curriculum_time_s": 10.0} if (method, seed) == ("A", 0) else None
+            _run_dir(tmp_path / "runs" / method / f"seed{seed}", curve, summary=summary)
+    groups = groups or {"A": "runs/A", "B": ["runs/B/seed0", "runs/B/seed1"]}
+    manifest = tmp_path / "docs" / "results" / "manifest.toml"
+    manifest.parent.mkdir(parents=True)
+    manifest.write_text("\n".join([
+        'root = "../.."', 'markdown = "docs/results.md"', "",
+        "[[comparison]]", 'id = "cmp"', 'title = "PointUMaze, fixture"', 'out = "docs/results/cmp"',
+        'compare = [["A", "B"]]', "[comparison.groups]", *(f"{k} = {json.dumps(v)}" for k, v in groups.items()), "",
+        "[[table1]]", 'maze = "PointUMaze"', 'label = "A"', 'comparison = "cmp"', 'paper = "PIDCRL"', "",
+        "[[table1]]", 'maze = "PointUMaze"', 'label = "B"', 'comparison = "cmp"', 'paper = "OUTPACE"', "",
+        "[[table1]]", 'maze = "PointSpiralMaze"', 'label = "PIDCRL, Q-function"', 'paper = "PIDCRL"', ""]))
+    doc = tmp_path / "docs" / "results.md"
+    doc.write_text(PROSE_BEFORE + f"<!-- results:{marker} -->\nan outdated table\n<!-- /results:{marker} -->"
+                   + PROSE_MIDDLE + "<!-- results:table1 -->\n<!-- /results:table1 -->" + PROSE_AFTER)
+    return manifest, doc
+
+
+def _block(text: str, mid: str) -> list[str]:
+    body = text.split(f"<!-- results:{mid} -->\n", 1)[1].split(f"<!-- /results:{mid} -->", 1)[0]
+    return body.splitlines()
+
+
+def test_results_writes_every_figure_and_the_tables_between_the_markers(tmp_path, capsys):
+    manifest, doc = _fixture(tmp_path)
+    assert main(["results", str(manifest)]) == 0
+    out = tmp_path / "docs" / "results" / "cmp"
+    for name in ("success.png", "final_distance.png", "goals_A.png", "goals_B.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    printed = capsys.readouterr().out
+    assert f"wrote {out / 'report.md'} and its figures" in printed and f"wrote {doc}" in printed
+
+    text = doc.read_text()
+    block = _block(text, "cmp")
+    assert block[0] == "" and block[-1] == ""  # blank lines set the table off from the markers
+    # steps to the first 1.0: A 2,000 and 4,000 (3,000 +- 1,000), B 3,000 and never; final success,
+    # last wall time, the curriculum's share (A seed 0's summary.json: 10 of 40 s)
+    assert "| A | 2 | 3,000 +- 1,000 | 2,000-4,000 | 2,000, 4,000 | 1.00 | 40 | 25.0 % |" in block
+    assert "| B | 2 | - (1 of 2 seeds reach it) | - | 3,000, - | 0.75 | 40 | - |" in block
+    assert "| A vs B | 2 vs 2 | 1.0 | 0.667 |" in block  # the compare pair's rank test (A's 4,000 > B's 3,000)
+    assert "an outdated table" not in text
+    assert not any(line.startswith(("#", "![")) for line in block)  # no heading, no figure lines
+    assert _block(text, "table1") == [
+        "",
+        "| maze | method | report | steps to the first success 1.0, mean +- std (seeds reaching it / seeds) "
+        "| per seed | paper, Table I (5 runs) |",
+        "|---|---|---|---|---|---|",
+        "| PointUMaze | A | cmp | 3,000 +- 1,000 (2 / 2) | 2,000, 4,000 | 25,400 +- 1,020 |",
+        "| PointUMaze | B | cmp | 3,000 (1 / 2) | 3,000, - | 29,800 +- 4,166 |",
+        "| PointSpiralMaze | PIDCRL, Q-function | - | not run | | 234,125 +- 23,089 |",
+        ""]
+    # the prose outside the markers, untouched
+    assert text.startswith(PROSE_BEFORE + "<!-- results:cmp -->\n")
+    assert "<!-- /results:cmp -->" + PROSE_MIDDLE + "<!-- results:table1 -->\n" in text
+    assert text.endswith("<!-- /results:table1 -->" + PROSE_AFTER)
+
+    # a second run rewrites the same document
+    assert main(["results", str(manifest)]) == 0
+    assert doc.read_text() == text
+    assert f"wrote {doc}" not in capsys.readouterr().out  # unchanged, so not written
+
+
+def test_a_marker_without_a_comparison_is_an_error_naming_the_fix(tmp_path, capsys):
+    manifest, doc = _fixture(tmp_path, marker="nope")
+    before = doc.read_text()
+    assert main(["results", str(manifest)]) == 2
+    err = capsys.readouterr().err
+    assert "<!-- results:nope -->" in err and 'add a [[comparison]] with id = "nope" to the manifest' in err
+    assert doc.read_text() == before and not (tmp_path / "docs" / "results" / "cmp").exists()  # nothing written
+
+
+def test_a_missing_run_directory_is_an_error_naming_the_fix(tmp_path, capsys):
+    manifest, doc = _fixture(tmp_path, groups={"A": "runs/A", "B": "runs/B,runs/typo"})
+    assert main(["results", str(manifest)]) == 2
+    err = capsys.readouterr().err
+    assert "group 'B'" in err and "runs/typo" in err and "fix the path in the manifest" in err
+    assert main(["results", str(tmp_path / "none.toml")]) == 2
+    assert "no manifest at" in capsys.readouterr().err
+
+
+def test_markers_must_open_and_close():
+    assert update_markdown("a\n<!-- results:x -->\nold\n<!-- /results:x -->\nb\n", {"x": "new"}) == \
+        "a\n<!-- results:x -->\n\nnew\n\n<!-- /results:x -->\nb\n"
+    with pytest.raises(ResultsError, match=r"add <!-- /results:x --> on a line after it"):
+        update_markdown("<!-- results:x -->\nold\n", {"x": "new"})
+    with pytest.raises(ResultsError, match=r"closes a block that is not open"):
+        update_markdown("old\n<!-- /results:x -->\n", {"x": "new"})
+    with pytest.raises(ResultsError, match=r"add \[\[table1\]\] rows"):
+        update_markdown("<!-- results:table1 -->\n<!-- /results:table1 -->\n", {"x": "new"})
+
