@@ -132,3 +132,14 @@ def test_markers_must_open_and_close():
     with pytest.raises(ResultsError, match=r"add \[\[table1\]\] rows"):
         update_markdown("<!-- results:table1 -->\n<!-- /results:table1 -->\n", {"x": "new"})
 
+
+def test_the_repository_manifest_covers_the_results_document():
+    manifest = load_manifest(ROOT / "docs" / "results" / "manifest.toml")  # every run directory and glob is there
+    text = (ROOT / "docs" / "results.md").read_text()
+    ids = re.findall(r"^<!-- results:(\S+) -->$", text, re.MULTILINE)
+    assert set(ids) == {*manifest.comparisons, "table1"}
+    # the committed Table I is what the kept run directories give (the reference implementation's
+    # eight PointNMaze runs are the paper's PIDCRL figure)
+    assert "\n".join(_block(text, "table1")).strip() == table1(manifest)
+    assert "| PointNMaze | PIDCRL averaging (reference implementation) | nmaze-reference-mask | 87,625 +- 21,702 (8 / 8)" \
+        in table1(manifest)
