@@ -9,6 +9,16 @@ import pidcrl  # noqa: F401  (registers the gymnasium ids)
 from pidcrl.mazes import MAZES, MazeSpec
 
 
+@pytest.fixture(autouse=True)
+def _denormals_back_on():
+    """A training run flushes denormal floats to zero process-wide (``pidcrl.train.seed_run``),
+    and hypothesis refuses to draw floats in that mode: each test leaves it as it found it."""
+    yield
+    import torch
+
+    torch.set_flush_denormal(False)
+
+
 @pytest.fixture(params=sorted(MAZES))
 def maze(request) -> MazeSpec:
     return MAZES[request.param]
