@@ -25,9 +25,9 @@ cycle). The agent's critic is trained on the AIM reward here, not on HGG's -1/0 
 clip and the scale keep the reference's form (with the AIM reward, which is negative, the clip
 bounds the value term to ``[-d_max / L, 0]`` as in HGG).
 
-Deviation from ``shared/reference.md``: its section 10 names a pool of 50 trajectories (the
-episodes of a cycle); the authors' code keeps ``hgg_pool_size = 1000`` and pads it, which is
-the default here (``hgg.pool_size=50`` gives the reference's reading).
+The pool: ``shared/reference.md`` section 10 (this project's reading of the method) names the
+last 50 trajectories, the episodes of a cycle, which is the default; the authors' code keeps
+``hgg_pool_size = 1000`` trajectories (``hgg.pool_size=1000`` gives that).
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ class HGGConfig:
 
     Attributes:
         episodes: episodes per cycle, and targets matched per cycle (the code's 50).
-        pool_size: achieved trajectories kept (the code's ``hgg_pool_size``, 1000).
+        pool_size: achieved trajectories kept (reference.md: the 50 of a cycle; the authors' code's
+            ``hgg_pool_size``: 1000).
         target_noise: std of the targets around the final goal (delta, the success radius 0.5).
         c: weight of the initial-state distance in the cost (3.0).
         lipschitz: ``L``, the Lipschitz constant that scales the value term (5.0).
@@ -63,7 +64,7 @@ class HGGConfig:
     """
 
     episodes: int = 50
-    pool_size: int = 1000
+    pool_size: int = 50
     target_noise: float = 0.5
     c: float = 3.0
     lipschitz: float = 5.0
