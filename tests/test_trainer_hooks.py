@@ -182,3 +182,14 @@ def test_readme_trainer_section_runs_as_written(tmp_path, monkeypatch):
     run = tmp_path / "runs" / "my-trainer"
     assert [r["step"] for r in _rows(run / "eval.csv")] == ["500", "1000"]
     assert len(_rows(run / "curriculum.csv")) == 10  # one goal per episode of the 1,000 steps
+
+
+def test_a_curriculum_that_learns_from_the_agents_batches_is_refused():
+    from pidcrl.curricula import VDS
+    from pidcrl.mazes import get_maze
+    from pidcrl.trainers import CurriculumHook
+    from pidcrl.transforms import CurriculumGoal
+
+    spec = get_maze("PointUMaze")
+    with pytest.raises(ValueError, match="vds curriculum trains on the agent's batches"):
+        CurriculumHook(VDS(spec), CurriculumGoal(spec))

@@ -82,6 +82,9 @@ class CurriculumHook(TrainerHookBase):
                  num_threads: int | None = None):
         if random_walk_anchor not in ("agent", "candidates"):
             raise ValueError(f"random_walk_anchor must be 'agent' or 'candidates', got {random_walk_anchor!r}")
+        if type(curriculum).learn is not Curriculum.learn:
+            raise ValueError(f"the {curriculum.name} curriculum trains on the agent's batches (Curriculum.learn), which "
+                             "these hooks do not pass it; run it with pidcrl's loop (its recipe phase, or pidcrl train)")
         self.curriculum, self.goal_transform, self.aim_loss = curriculum, goal_transform, aim_loss
         self.random_walk_anchor = random_walk_anchor
         self.goals_csv = None if goals_csv is None else Path(goals_csv)
