@@ -158,6 +158,17 @@ def test_pidcrl_every_n_keeps_goals_between_calls(checkpoint):
     assert cur.calls == 2 and cur.batches == 4
 
 
+def test_pidcrl_stats_survive_a_checkpoint(checkpoint):
+    """A resumed run's summary counts the curriculum's time before the checkpoint too."""
+    env, agent, nets = agent_networks()
+    cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average"), seed=0)
+    cur.next_goals(env.rollout(10, agent.actor), nets)
+    assert cur.time_s > 0
+    resumed = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average"), seed=0)
+    resumed.load_state_dict(cur.state_dict())
+    assert resumed.stats() == cur.stats()
+
+
 def test_twin_q_matches_sac_loss_q_values():
     env, agent, nets = agent_networks()
     episodes = env.rollout(5, agent.actor)

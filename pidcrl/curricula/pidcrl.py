@@ -129,7 +129,9 @@ class PIDCRL(Curriculum):
 
     @property
     def fallbacks(self) -> int:
-        return 0 if self.selector is None else self.selector.fallbacks
+        if self.selector is None:  # not built yet: a restored count, else none
+            return 0 if self._selector_state is None else self._selector_state[1]
+        return self.selector.fallbacks
 
     @property
     def valid_fraction(self) -> float:
@@ -209,7 +211,7 @@ class PIDCRL(Curriculum):
         state.update(batches=self.batches, calls=self.calls, candidates=self.candidates, valid=self.valid,
                      last=self._last, candidates_last=self._candidates, inpainting_generator=self.inpainting.generator.get_state(),
                      selector_generator=None if self.selector is None else self.selector.generator.get_state(),
-                     fallbacks=self.fallbacks)
+                     fallbacks=self.fallbacks, time_s=self.time_s)
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -217,6 +219,7 @@ class PIDCRL(Curriculum):
         self.batches, self.calls = state["batches"], state["calls"]
         self.candidates, self.valid, self._last = state["candidates"], state["valid"], state["last"]
         self._candidates = state.get("candidates_last")
+        self.time_s = state.get("time_s", 0.0)  # a checkpoint written before it was kept: counted from here
         self.inpainting.generator.set_state(state["inpainting_generator"])
         if state["selector_generator"] is not None:
             self._selector_state = (state["selector_generator"], state["fallbacks"])
