@@ -44,7 +44,9 @@ __all__ = ["PAPER_TABLE_I", "Comparison", "Manifest", "ResultsError", "load_mani
            "write_results"]
 
 #: The paper's Table I: steps (rounded) to success rate 1.0, mean and std over 5 runs; PIDCRL with
-#: averaging on PointUMaze and PointNMaze and the Q-function selector on PointSpiralMaze.
+#: averaging on PointUMaze and PointNMaze and the Q-function selector on PointSpiralMaze. The paper
+#: lists a method on a maze only where all 5 of its runs reached 1.0 within 1e6 steps: of the other
+#: baselines only HGG on PointUMaze (and GRADIENT, which pidcrl does not implement).
 PAPER_TABLE_I: dict[tuple[str, str], tuple[int, int]] = {
     ("PointUMaze", "PIDCRL"): (25_400, 1_020),
     ("PointNMaze", "PIDCRL"): (87_625, 21_702),
@@ -52,6 +54,7 @@ PAPER_TABLE_I: dict[tuple[str, str], tuple[int, int]] = {
     ("PointUMaze", "OUTPACE"): (29_800, 4_166),
     ("PointNMaze", "OUTPACE"): (113_333, 24_267),
     ("PointSpiralMaze", "OUTPACE"): (396_875, 111_451),
+    ("PointUMaze", "HGG"): (48_750, 24_314),
 }
 
 TABLE1_ID = "table1"
