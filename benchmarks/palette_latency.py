@@ -1,0 +1,119 @@
+"""Where one PIDCRL inpainting call goes (k candidates of one episode), and what a faster UNet layout buys.
+
+    python benchmarks/palette_latency.py [--maze PointUMaze] [--k 8] [--repeats 30] [--threads 1]
+
+On held-out episodes of the maze's shipped teacher recording, with the maze's shipped Palette
+model and its own sampler settings, one torch thread by default (the overlapped loop gives the
+curriculum one core). Median wall time of each part of ``Palette.propose`` as the curriculum calls
+it: the heatmap, the masks, the sampler (the UNet's steps), marker recovery, and the average
+selector over the candidates; then the whole call with the UNet in ``channels_last`` memory
+format and, where it compiles, under ``torch.compile`` (inference only), each checked to give the
+same candidates' validity and nearly the same goals as the default (the candidate-quality check).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+from pathlib import Path
+
+import torch
+
+from pidcrl.hardware import describe
+from pidcrl.image import recover_markers
+from pidcrl.mazes import get_maze
+from pidcrl.palette import load_palette
+from pidcrl.palette.evaluate import held_out_episodes
+from pidcrl.palette.model import use_bf16
+
+ROOT = Path(__file__).parents[1]
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1000 * sorted(times)[len(times) // 2]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--maze", default="PointUMaze")
+    p.add_argument("--k", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
+    args = p.parse_args()
+    print(describe())  # every figure below is of this CPU
+    torch.set_num_threads(args.threads)
+
+    spec = get_maze(args.maze)
+    palette = load_palette(ROOT / "pidcrl" / "data" / "palette" / f"{spec.name}.pt", spec)
+    held = held_out_episodes(palette, ROOT / "data" / "teacher" / f"{spec.name}-outpace-seed0")
+    positions = held["positions"][:1]
+    heat = palette.heatmaps(positions)
+    s = palette.config.sampling
+    g = palette.geometry
+    print(f"# {spec.name}, {g.height}x{g.width} px, k = {args.k}, sampler {s.sampler} {s.steps} steps, bf16 {use_bf16(s.bf16, palette.device)} (asked: {s.bf16}), "
+          f"{sum(q.numel() for q in palette.network.parameters()):,} UNet parameters, {args.threads} thread(s)")
+
+    gen = torch.Generator().manual_seed(0)
+    masks = palette.masks(heat, k=args.k, generator=gen)
+    images = palette.inpaint(heat, masks, generator=gen)
+    goals, valid, _ = recover_markers(images, palette.geometry, palette.spec, marker_size=palette.config.marker_size,
+                                      min_blob_pixels=palette.min_marker_pixels)
+
+    def select():  # the average selector's arithmetic on the candidates
+        w = valid.float()[..., None]
+        return (goals.nan_to_num() * w).sum(1) / w.sum(1).clamp(min=1)
+
+    parts = {
+        "heatmap": lambda: palette.heatmaps(positions),
+        "masks": lambda: palette.masks(heat, k=args.k, generator=gen),
+        "sampler (UNet steps)": lambda: palette.inpaint(heat, masks, generator=gen),
+        "marker recovery": lambda: recover_markers(images, palette.geometry, palette.spec,
+                                                   marker_size=palette.config.marker_size,
+                                                   min_blob_pixels=palette.min_marker_pixels),
+        "average selection": select,
+        "whole propose()": lambda: palette.propose(heat, k=args.k, generator=gen),
+    }
+    base = {}
+    print("\n| part of one call | median (ms) |\n|---|---|")
+    for name, fn in parts.items():
+        base[name] = median_ms(fn, args.repeats)
+        print(f"| {name} | {base[name]:.1f} |", flush=True)
+
+    def candidates(pal):
+        out = pal.propose(heat, k=args.k, generator=torch.Generator().manual_seed(1))
+        return out["goals"], out["valid"]
+
+    ref_goals, ref_valid = candidates(palette)
+    variants = {"channels_last": lambda net: net.to(memory_format=torch.channels_last)}
+    if not args.no_compile:
+        variants["torch.compile (inference)"] = lambda net: torch.compile(net, dynamic=False)
+    print("\n| UNet variant | whole propose() (ms) | vs default | same validity | max goal difference (world units) |")
+    print("|---|---|---|---|---|")
+    print(f"| default | {base['whole propose()']:.1f} | 1.00x | - | - |")
+    for name, make in variants.items():
+        pal = copy.copy(palette)
+        try:
+            pal.network = make(copy.deepcopy(palette.network))
+            t0 = time.perf_counter()
+            goals_v, valid_v = candidates(pal)  # the first call compiles
+            first = time.perf_counter() - t0
+            ms = median_ms(lambda: pal.propose(heat, k=args.k, generator=gen), args.repeats)
+        except Exception as exc:  # a missing compiler, an unsupported op: say so and go on
+            print(f"| {name} | failed: {type(exc).__name__}: {str(exc).splitlines()[0][:80]} | | | |")
+            continue
+        both = ref_valid & valid_v
+        diff = (goals_v - ref_goals)[both].abs().max().item() if both.any() else float("nan")
+        print(f"| {name} | {ms:.1f} (first call {first:.1f} s) | {base['whole propose()'] / ms:.2f}x | "
+              f"{'yes' if torch.equal(valid_v, ref_valid) else 'no'} | {diff:.3g} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
