@@ -1,9 +1,10 @@
 """The curriculum beside the learner: PIDCRL runs with and without ``overlap_curriculum``, side by side.
 
-    python benchmarks/overlap.py [--steps 6000] [--maze PointUMaze] [--checkpoint PATH]
+    python benchmarks/overlap.py [--steps 6000] [--recipe point_umaze] [--checkpoint PATH]
 
-Each run is PIDCRL (average selector, the maze's shipped Palette model unless ``--checkpoint``)
-with the recipe's agent, evaluation every 1,000 steps and no checkpoints, the same seed, in this
+Each run is the recipe's PIDCRL run (``recipes/<recipe>.py``: its agent, AIM and evaluation every
+1,000 steps) with the average selector, the maze's shipped Palette model unless ``--checkpoint``
+and no checkpoints, the same seed, in this
 process one after the other. For each: the wall time, env steps/s, the time the loop *waited* for
 the curriculum (the summary's ``curriculum_time_s``) as a share of the wall time, and the total
 time PIDCRL spent proposing goals (``curriculum_stats.time_s``: on its own thread when overlapped).
@@ -16,15 +17,16 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from pidcrl.config import TrainConfig
-from pidcrl.curricula.pidcrl import PIDCRLConfig
-from pidcrl.agent import AIMConfig
 from pidcrl.hardware import describe
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
 
 
 def _curve(run_dir: Path) -> list[list[str]]:
@@ -37,19 +39,21 @@ def _curve(run_dir: Path) -> list[list[str]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=6000)
-    parser.add_argument("--maze", default="PointUMaze")
+    parser.add_argument("--recipe", default="point_umaze", help="a recipe of recipes/ (default %(default)s)")
     parser.add_argument("--checkpoint", default="", help="Palette checkpoint (default: the maze's shipped one)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the run without overlap")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     from pidcrl.train import train  # after argparse: --help stays fast
 
+    recipe = importlib.import_module(args.recipe).RECIPE
+
     print(describe())  # every figure below is of this CPU
     curves = {}
     for overlap in (False, True):
-        cfg = TrainConfig(maze=args.maze, curriculum="pidcrl", total_steps=args.steps, seed=args.seed, eval_every=1000,
-                          checkpoint_every=0, num_threads=args.threads, overlap_curriculum=overlap,
-                          aim=AIMConfig(penalty_coef=25.0), pidcrl=PIDCRLConfig(selector="average", checkpoint=args.checkpoint))
+        cfg = recipe.train_config("pidcrl", seed=args.seed, checkpoint=args.checkpoint, overrides=[
+            f"total_steps={args.steps}", f"num_threads={args.threads}", "checkpoint_every=0",
+            "pidcrl.selector=average", f"overlap_curriculum={str(overlap).lower()}"])
         with tempfile.TemporaryDirectory() as tmp:
             run_dir = Path(tmp) / "run"
             t0 = time.perf_counter()

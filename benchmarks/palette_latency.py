@@ -19,13 +19,16 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
+from pidcrl.curricula.pidcrl import shipped_checkpoint
 from pidcrl.hardware import describe
 from pidcrl.image import recover_markers
 from pidcrl.mazes import get_maze
 from pidcrl.palette import load_palette
 from pidcrl.palette.evaluate import held_out_episodes
 from pidcrl.palette.model import use_bf16
+from pidcrl.transforms import AverageSelection
 
 ROOT = Path(__file__).parents[1]
 
@@ -52,7 +55,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     spec = get_maze(args.maze)
-    palette = load_palette(ROOT / "pidcrl" / "data" / "palette" / f"{spec.name}.pt", spec)
+    palette = load_palette(shipped_checkpoint(spec), spec)
     held = held_out_episodes(palette, ROOT / "data" / "teacher" / f"{spec.name}-outpace-seed0")
     positions = held["positions"][:1]
     heat = palette.heatmaps(positions)
@@ -64,21 +67,21 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     masks = palette.masks(heat, k=args.k, generator=gen)
     images = palette.inpaint(heat, masks, generator=gen)
-    goals, valid, _ = recover_markers(images, palette.geometry, palette.spec, marker_size=palette.config.marker_size,
-                                      min_blob_pixels=palette.min_marker_pixels)
 
-    def select():  # the average selector's arithmetic on the candidates
-        w = valid.float()[..., None]
-        return (goals.nan_to_num() * w).sum(1) / w.sum(1).clamp(min=1)
+    def recover():  # as Palette.propose recovers the markers
+        return recover_markers(images, palette.geometry, palette.spec, marker_size=palette.config.marker_size,
+                               min_blob_pixels=palette.min_marker_pixels)
 
+    goals, valid, _ = recover()
+    average = AverageSelection(seed=0)  # the transform the curriculum runs, on that call's candidates
+    selection_td = TensorDict({"candidate_goals": goals, "candidate_valid": valid,
+                               "desired_goal": torch.tensor([spec.goal], dtype=torch.float32)}, batch_size=[1])
     parts = {
         "heatmap": lambda: palette.heatmaps(positions),
         "masks": lambda: palette.masks(heat, k=args.k, generator=gen),
         "sampler (UNet steps)": lambda: palette.inpaint(heat, masks, generator=gen),
-        "marker recovery": lambda: recover_markers(images, palette.geometry, palette.spec,
-                                                   marker_size=palette.config.marker_size,
-                                                   min_blob_pixels=palette.min_marker_pixels),
-        "average selection": select,
+        "marker recovery": recover,
+        "average selection": lambda: average(selection_td.clone()),
         "whole propose()": lambda: palette.propose(heat, k=args.k, generator=gen),
     }
     base = {}
