@@ -23,7 +23,7 @@ from torchrl.envs import EnvBase
 from pidcrl.agent import SACAgent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
-from pidcrl.curricula import Curriculum
+from pidcrl.curricula import CURRICULA, Curriculum
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
@@ -200,7 +200,8 @@ def load_run_checkpoint(run_dir: str | Path, cfg: TrainConfig | None = None) -> 
 
     Args:
         run_dir: the run directory.
-        cfg: when given, must equal the run's config except ``total_steps``.
+        cfg: when given, must equal the run's config except ``total_steps`` and the sections of
+            curricula other than the run's own.
 
     Raises:
         CheckpointError: no readable checkpoint, or one of another format or config.
@@ -233,6 +234,12 @@ def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
     saved = TrainConfig.from_dict(saved).to_dict()
     saved, given = json.loads(json.dumps(saved)), json.loads(json.dumps(given))
     saved.pop("total_steps"), given.pop("total_steps")
+    # the settings of curricula the run does not use cannot change it: a recipe default of PIDCRL's
+    # does not stop an OUTPACE run from resuming (a different curriculum is a difference itself)
+    if saved.get("curriculum") == given.get("curriculum"):
+        own = CURRICULA.get(saved.get("curriculum"), (None, None))[1]
+        for section in {s for _, s in CURRICULA.values() if s is not None and s != own}:
+            saved.pop(section, None), given.pop(section, None)
     if saved != given:
         diff = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
         raise ConfigError(f"--resume with a config that differs from the run's in {run_dir} ({', '.join(diff)}); "

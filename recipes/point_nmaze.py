@@ -23,10 +23,11 @@ from pidcrl.recipe import Recipe, run_recipe
 
 # PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral); evaluation
 # every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
-# 1.0 compare with its curves and Table I.
+# 1.0 compare with its curves and Table I. An average of candidates that lands in a wall is moved to
+# the nearest free point (pidcrl.project_to_free): measured to help on U and N, docs/results.md.
 RECIPE = Recipe(
     rl=TrainConfig(maze="PointNMaze", total_steps=300_000, eval_every=1000, aim=AIMConfig(penalty_coef=25.0),
-                      pidcrl=PIDCRLConfig(selector="average")),
+                      pidcrl=PIDCRLConfig(selector="average", project_to_free=True)),
     palette=PaletteConfig(resolution=32, steps=3000),
     # the teacher converges long before this budget ends: Palette learns the curriculum from the
     # episodes before its first success (PaletteConfig.max_step)

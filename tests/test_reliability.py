@@ -126,6 +126,19 @@ def test_resume_with_another_config_is_refused_and_changes_nothing(tmp_path):
     assert snapshot(run) == before
 
 
+def test_resume_ignores_the_settings_of_curricula_the_run_does_not_use(tmp_path):
+    # a recipe that changes a PIDCRL default (as pidcrl.project_to_free did) must not strand OUTPACE runs
+    run = tmp_path / "run"
+    train(run_config("total_steps=300", "curriculum=outpace"), run, progress=False)
+    train(run_config("total_steps=600", "curriculum=outpace", "pidcrl.k=4"), run, resume=True,
+          progress=False)
+    assert load_run_checkpoint(run)["step"] == 600
+    with pytest.raises(ConfigError, match=r"differs from the run's.*\(outpace\)"):  # its own section still counts
+        train(run_config("total_steps=900", "curriculum=outpace", "outpace.top_k=5"), run, resume=True, progress=False)
+    with pytest.raises(ConfigError, match=r"differs from the run's.*\(curriculum, outpace, pidcrl\)"):  # all of them
+        train(run_config("total_steps=900", "curriculum=none", "outpace.top_k=5"), run, resume=True, progress=False)
+
+
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
     run = tmp_path / "run"
     from pidcrl.agent import SACAgent
