@@ -366,6 +366,26 @@ def test_baseline_run_resumes_like_one_long_run_and_reports_its_goals(tmp_path, 
     assert summary["curriculum_stats"]
 
 
+@pytest.mark.parametrize("maze", ["PointNMaze", "PointSpiralMaze"])
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baseline_runs_on_every_maze_with_goals_in_its_goal_space(tmp_path, name, maze):
+    """``--set curriculum=<baseline>`` on the other two mazes (PointUMaze: the test above): every
+    episode gets a goal inside that maze's goal space, and the curriculum moves it."""
+    import numpy as np
+
+    from pidcrl.mazes import get_maze
+
+    extra = [f"maze={maze}", f"curriculum={name}", "record=false", "checkpoint_every=0", *BASELINES[name]]
+    horizon = get_maze(maze).horizon
+    train(run_config(f"total_steps={4 * horizon}", f"eval_every={4 * horizon}", f"agent.init_random_frames={2 * horizon}",
+                     *extra), tmp_path / "run", progress=False)
+    rows = [r.split(",") for r in (tmp_path / "run" / "curriculum.csv").read_text().splitlines()[1:]]
+    goals = np.array([[float(r[2]), float(r[3])] for r in rows])
+    spec = get_maze(maze)
+    assert len(goals) == 4 and len({tuple(g) for g in goals}) > 1
+    assert (goals >= np.asarray(spec.goal_low) - 1e-6).all() and (goals <= np.asarray(spec.goal_high) + 1e-6).all()
+
+
 # ------------------------------------------- a failed start writes nothing (issue 16)
 # A tiny PIDCRL run: two episodes, no updates, one evaluation episode, two candidates.
 START = ["--steps", "200", "--no-progress"] + [a for item in (
