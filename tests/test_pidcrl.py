@@ -169,6 +169,23 @@ def test_pidcrl_stats_survive_a_checkpoint(checkpoint):
     assert resumed.stats() == cur.stats()
 
 
+def test_pidcrl_channels_last_proposes_the_same_candidates():
+    """``pidcrl.channels_last`` changes the UNet's memory layout, not its goals (the shipped model)."""
+    env, agent, nets = agent_networks()
+    episodes = env.rollout(30, agent.actor)
+    out = {}
+    for layout in (False, True):
+        cur = PIDCRL(U, PIDCRLConfig(k=4, selector="average", channels_last=layout), seed=0)
+        weight = next(p for p in cur.inpainting.palette.network.parameters() if p.dim() == 4)
+        assert weight.is_contiguous(memory_format=torch.channels_last) == layout
+        out[layout] = cur.propose(episodes, nets)
+    assert torch.equal(out[True]["candidate_valid"], out[False]["candidate_valid"])
+    valid = out[False]["candidate_valid"]
+    assert valid.any()
+    torch.testing.assert_close(out[True]["candidate_goals"][valid], out[False]["candidate_goals"][valid],
+                               atol=1e-4, rtol=0)
+
+
 def test_twin_q_matches_sac_loss_q_values():
     env, agent, nets = agent_networks()
     episodes = env.rollout(5, agent.actor)

@@ -48,8 +48,11 @@ class PIDCRLConfig:
         steps: DDIM steps; 0: the checkpoint's.
         project_to_free: ``average`` selector only: a mean of valid candidates that falls inside
             a wall (candidates on either side of it) moves to the nearest point the agent can
-            reach (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Off until
-            measured on PointUMaze and PointNMaze.
+            reach (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Off here; the
+            PointUMaze and PointNMaze recipes turn it on (measured there, docs/results.md).
+        channels_last: keep the UNet's weights in ``channels_last`` memory format for inference:
+            1.19-1.26x faster calls on an AVX2 core (docs/benchmarks.md section 7) with the same
+            candidates to float rounding (not bit for bit, so off by default).
     """
 
     checkpoint: str = ""
@@ -62,6 +65,7 @@ class PIDCRLConfig:
     sampler: str = ""
     steps: int = 0
     project_to_free: bool = False
+    channels_last: bool = False
 
     def validate(self) -> "PIDCRLConfig":
         """Checks the values a user can get wrong; raises :class:`~pidcrl.overrides.ConfigError` naming the fix."""
@@ -113,6 +117,8 @@ class PIDCRL(Curriculum):
         super().__init__(spec, seed=seed)
         self.config = cfg = (config or PIDCRLConfig()).validate()
         palette = load_palette(cfg.checkpoint or shipped_checkpoint(spec), spec, device=device)
+        if cfg.channels_last:
+            palette.network = palette.network.to(memory_format=torch.channels_last)
         sampling = palette.config.sampling.with_overrides(sampler=cfg.sampler, steps=cfg.steps)
         self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
                                          footprint=palette.config.footprint)
