@@ -144,8 +144,7 @@ def test_pidcrl_project_to_free_moves_an_average_out_of_the_wall(checkpoint, pro
     monkeypatch.setattr(cur.inpainting.palette, "propose", one_in_each_corridor)
     goals = cur.next_goals(env.rollout(5, agent.actor), nets)
     torch.testing.assert_close(goals, torch.tensor([[2.0, 1.6 if project else 3.5]] * 2))
-    with pytest.raises(ConfigError, match="average selector only"):
-        PIDCRLConfig(selector="aim", project_to_free=True).validate()
+    PIDCRLConfig(selector="aim", project_to_free=True).validate()  # the others ignore it (see below)
 
 
 def test_pidcrl_every_n_keeps_goals_between_calls(checkpoint):
@@ -184,6 +183,23 @@ def test_pidcrl_channels_last_proposes_the_same_candidates():
     assert valid.any()
     torch.testing.assert_close(out[True]["candidate_goals"][valid], out[False]["candidate_goals"][valid],
                                atol=1e-4, rtol=0)
+
+
+def test_recipes_project_to_free_leaves_the_other_selectors_usable():
+    """The U and N recipes turn project_to_free on; ``--set pidcrl.selector=aim`` must still run."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("point_umaze", Path(__file__).parents[1] / "recipes" / "point_umaze.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    assert recipe.RECIPE.rl.pidcrl.project_to_free
+    for selector in ("aim", "q", "aim_q"):
+        cfg = recipe.RECIPE.train_config("pidcrl", seed=0, overrides=[f"pidcrl.selector={selector}"])
+        cfg.validate()
+        env, agent, nets = agent_networks()
+        cur = PIDCRL(U, PIDCRLConfig(k=2, selector=selector, project_to_free=True), seed=0)
+        assert cur.next_goals(env.rollout(10, agent.actor), nets).shape == (2, 2)
 
 
 def test_twin_q_matches_sac_loss_q_values():

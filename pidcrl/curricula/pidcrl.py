@@ -46,10 +46,12 @@ class PIDCRLConfig:
         aim_weight: weight of the AIM potential in ``aim_q``.
         sampler: ``"ddim"`` or ``"ddpm"``; empty: the checkpoint's.
         steps: DDIM steps; 0: the checkpoint's.
-        project_to_free: ``average`` selector only: a mean of valid candidates that falls inside
-            a wall (candidates on either side of it) moves to the nearest point the agent can
-            reach (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Off here; the
-            PointUMaze and PointNMaze recipes turn it on (measured there, docs/results.md).
+        project_to_free: a mean of valid candidates that falls inside a wall (candidates on
+            either side of it) moves to the nearest point the agent can reach
+            (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Only averaging can
+            make such a goal, so the other selectors ignore it, as averaging ignores
+            ``temperature``. Off here; the PointUMaze and PointNMaze recipes turn it on
+            (measured there, docs/results.md), and ``--set pidcrl.selector=aim`` still works with them.
         channels_last: keep the UNet's weights in ``channels_last`` memory format for inference:
             1.19-1.26x faster calls on an AVX2 core (docs/benchmarks.md section 7) with the same
             candidates to float rounding (not bit for bit, so off by default).
@@ -73,8 +75,6 @@ class PIDCRLConfig:
                       aim_weight=FINITE, steps=NON_NEGATIVE)
         if self.selector not in SELECTORS:
             raise ConfigError(f"unknown pidcrl.selector {self.selector!r}; known: {', '.join(SELECTORS)}")
-        if self.project_to_free and self.selector != "average":
-            raise ConfigError(f"pidcrl.project_to_free applies to the average selector only, not to {self.selector!r}")
         if self.sampler not in ("", "ddim", "ddpm"):
             raise ConfigError(f"pidcrl.sampler must be 'ddim', 'ddpm' or empty, got {self.sampler!r}")
         if self.checkpoint and not Path(self.checkpoint).is_file():
