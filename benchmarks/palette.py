@@ -55,7 +55,7 @@ def main() -> None:
     sub = held[: args.ddpm_episodes]
     heat = palette.heatmaps(held["positions"])
     base = palette.config.sampling
-    configs = [("ddpm", dataclasses.replace(base, sampler="ddpm", bf16=False))]
+    configs = [("ddpm", dataclasses.replace(base, sampler="ddpm", steps=palette.schedule.num_timesteps, bf16=False))]
     for s in (int(v) for v in args.steps.split(",")):
         for bf16 in (False, True):
             configs.append((f"ddim-{s}{' bf16' if bf16 else ''}", dataclasses.replace(base, sampler="ddim", steps=s, bf16=bf16)))

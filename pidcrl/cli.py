@@ -185,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_pe.add_argument("--out", type=Path, required=True, help="folder for metrics.json, metrics.md, grid.png")
     p_pe.add_argument("--k", type=int, default=8, help="candidates per heatmap")
     p_pe.add_argument("--sampler", choices=["ddim", "ddpm"], help="default: the checkpoint's")
-    p_pe.add_argument("--steps", type=int, help="DDIM steps (default: the checkpoint's)")
+    p_pe.add_argument("--steps", type=int, help="model calls of the sampler (DDPM below 1,000: respaced; default: the checkpoint's)")
     p_pe.add_argument("--episodes", type=int, help="evaluate on the first N held-out episodes only")
     p_pe.add_argument("--seed", type=int, default=0)
 

@@ -195,6 +195,52 @@ def test_ddpm_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0):
     np.testing.assert_allclose(out.numpy(), x, atol=1e-10, rtol=0)
 
 
+@pytest.mark.parametrize("clip_x0", [False, True])
+def test_respaced_ddpm_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0):
+    """Respaced DDPM (Nichol & Dhariwal 2021, section 4): the chain visits the trailing timesteps
+    ``ts`` and each jump ``t -> t'`` uses the posterior of the forward step with ``beta = 1 -
+    abar_t / abar_t'``; the last jump (to ``abar = 1``) lands on ``x0_hat`` without noise."""
+    cfg = ScheduleConfig(num_timesteps=40, beta_start=1e-3, beta_end=0.2)
+    steps, T = 6, cfg.num_timesteps
+    known, mask = _sampler_inputs(2)
+    model = RecordingModel(T)
+    out = ddpm_sample(model, NoiseSchedule(cfg), known, mask, steps=steps, generator=torch.Generator().manual_seed(9),
+                      clip_x0=clip_x0)
+
+    _, abar = _numpy_schedule(cfg)
+    ts = (np.round(np.arange(T, 0, -T / steps)).astype(np.int64) - 1).tolist()
+    g = torch.Generator().manual_seed(9)
+    draw = lambda: torch.randn(known.shape, generator=g, dtype=torch.float64).numpy()  # noqa: E731
+    m, k = mask.expand_as(known).numpy(), known.numpy()
+    x = np.where(m, draw(), k)
+    assert [int(t[0]) for _, t in model.calls] == ts and len(ts) == steps
+    for i, t in enumerate(ts):
+        np.testing.assert_allclose(model.calls[i][0], x, atol=1e-10, rtol=0, err_msg=f"x_t fed at step {i} (t={t})")
+        eps = 0.5 * x + 0.1 * t / T
+        x0 = (x - np.sqrt(1 - abar[t]) * eps) / np.sqrt(abar[t])
+        if clip_x0:
+            x0 = np.clip(x0, -1, 1)
+        a_prev = abar[ts[i + 1]] if i + 1 < len(ts) else 1.0
+        beta = 1 - abar[t] / a_prev
+        mean = beta * np.sqrt(a_prev) / (1 - abar[t]) * x0 + (1 - a_prev) * np.sqrt(1 - beta) / (1 - abar[t]) * x
+        x = mean + np.sqrt(beta * (1 - a_prev) / (1 - abar[t])) * draw() if i + 1 < len(ts) else mean
+        x = np.where(m, x, k)
+    np.testing.assert_allclose(out.numpy(), x, atol=1e-10, rtol=0)
+
+
+def test_ddpm_with_every_step_is_the_full_chain_and_respaced_ddpm_returns_x0_given_the_true_noise():
+    s = NoiseSchedule(ScheduleConfig(num_timesteps=30))
+    known, mask = _sampler_inputs(3)
+    full = ddpm_sample(RecordingModel(30), s, known, mask, generator=torch.Generator().manual_seed(4))
+    same = ddpm_sample(RecordingModel(30), s, known, mask, steps=30, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(full, same)
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.rand((2, 3, 8, 8), generator=g, dtype=torch.float64) * 2 - 1
+    ones = torch.ones((2, 1, 8, 8), dtype=torch.bool)
+    out = ddpm_sample(oracle(s, x0), s, torch.zeros_like(x0), ones, steps=7, generator=g)
+    torch.testing.assert_close(out, x0, atol=1e-9, rtol=0)
+
+
 def test_ddim_matches_diffusers_scheduler():
     diffusers = pytest.importorskip("diffusers")  # dev-only extra: pip install -e '.[dev]'
     s = NoiseSchedule()

@@ -45,7 +45,8 @@ class PIDCRLConfig:
         q_weight: weight of Q in ``aim_q``.
         aim_weight: weight of the AIM potential in ``aim_q``.
         sampler: ``"ddim"`` or ``"ddpm"``; empty: the checkpoint's.
-        steps: DDIM steps; 0: the checkpoint's.
+        steps: the sampler's model calls (DDPM below the schedule's 1,000: a respaced chain; the
+            reference ran 250 ancestral steps); 0: the checkpoint's.
         project_to_free: a mean of valid candidates that falls inside a wall (candidates on
             either side of it) moves to the nearest point the agent can reach
             (:class:`~pidcrl.transforms.goal_selection.AverageSelection`). Only averaging can

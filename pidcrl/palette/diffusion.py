@@ -7,7 +7,8 @@ clean after every step, so they come out unchanged.
 
 Samplers (each draws the ``B`` images of one call as one batch):
 
-* :func:`ddpm_sample` - ancestral DDPM over all ``T`` steps (the reference's sampler);
+* :func:`ddpm_sample` - ancestral DDPM, over all ``T`` steps or a respaced chain of fewer (the
+  reference sampled with 250 ancestral steps);
 * :func:`ddim_sample` - deterministic DDIM with "trailing" timestep spacing (the first step is
   at ``t = T - 1``). ``clip_x0=True`` clips the predicted clean image to ``[-1, 1]`` *and
   recomputes the noise from the clipped image*; clipping while keeping the raw noise prediction
@@ -156,37 +157,47 @@ def ddpm_sample(
     known: Tensor,
     mask: Tensor,
     *,
+    steps: int | None = None,
     generator: torch.Generator | None = None,
     clip_x0: bool = True,
 ) -> Tensor:
-    """Ancestral DDPM over all ``T`` steps (posterior ``q(x_{t-1} | x_t, x0_hat)``).
+    """Ancestral DDPM (posterior ``q(x_{t'} | x_t, x0_hat)``), over all ``T`` steps or respaced.
+
+    With ``steps < T`` the chain visits the trailing-spaced timesteps of :func:`ddim_timesteps`
+    and each step's posterior uses the effective beta ``1 - abar_t / abar_t'`` of the jump from
+    ``t`` to the next visited ``t'`` ("respacing", Nichol & Dhariwal 2021, section 4): the same
+    marginals ``q(x_t | x_0)`` as the full chain with ``steps`` model calls.
 
     Args:
         model: the noise predictor.
         schedule: the forward process.
         known: ``[B, C, H, W]`` image whose unmasked pixels are kept (masked ones are ignored).
         mask: bool ``[B, 1, H, W]``.
+        steps: model calls; ``None`` (or ``T``): every timestep.
         generator: source of the initial noise and of every step's noise.
         clip_x0: clip the predicted clean image to ``[-1, 1]`` before the posterior.
 
     Returns:
         ``[B, C, H, W]``: the inpainted images (unmasked pixels equal to ``known``).
     """
+    T = schedule.num_timesteps
+    ts = list(range(T - 1, -1, -1)) if steps is None or steps == T else ddim_timesteps(T, steps)
     mask, cond, x = _begin(known, mask, generator)
     betas = schedule.betas
     ac = schedule.alphas_cumprod
-    for t in range(schedule.num_timesteps - 1, -1, -1):
+    for i, t in enumerate(ts):
+        t_prev = ts[i + 1] if i + 1 < len(ts) else -1
         tt = torch.full((x.shape[0],), t, device=x.device)
         eps = model(cond, x, mask, tt.to(x.dtype)).to(x.dtype)
         x0 = schedule.predict_x0(x, tt, eps)
         if clip_x0:
             x0 = x0.clamp(-1, 1)
-        a_t, a_prev = float(ac[t]), float(ac[t - 1]) if t > 0 else 1.0
-        b = float(betas[t])
+        a_t, a_prev = float(ac[t]), float(ac[t_prev]) if t_prev >= 0 else 1.0
+        b = float(betas[t]) if t_prev == t - 1 else 1.0 - a_t / a_prev  # the full chain's own beta
         c0 = a_prev**0.5 * b / (1 - a_t)
         ct = (1 - b) ** 0.5 * (1 - a_prev) / (1 - a_t)
         x = c0 * x0 + ct * x
-        if t > 0:
+        if t_prev >= 0:
             var = b * (1 - a_prev) / (1 - a_t)
             x = x + var**0.5 * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         x = paste_known(x, known, mask)
@@ -256,9 +267,9 @@ def sample(
     generator: torch.Generator | None = None,
     clip_x0: bool = True,
 ) -> Tensor:
-    """Dispatches to :func:`ddim_sample` (``steps`` calls) or :func:`ddpm_sample` (all ``T``)."""
+    """Dispatches to :func:`ddim_sample` or :func:`ddpm_sample`, each with ``steps`` model calls."""
     if sampler == "ddim":
         return ddim_sample(model, schedule, known, mask, steps=steps, generator=generator, clip_x0=clip_x0)
     if sampler == "ddpm":
-        return ddpm_sample(model, schedule, known, mask, generator=generator, clip_x0=clip_x0)
+        return ddpm_sample(model, schedule, known, mask, steps=steps, generator=generator, clip_x0=clip_x0)
     raise ValueError(f"unknown sampler {sampler!r}; known: {sorted(SAMPLERS)}")

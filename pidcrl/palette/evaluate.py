@@ -187,7 +187,7 @@ def write_palette_eval(
     sampling = palette.config.sampling.with_overrides(sampler=sampler, steps=steps)
     metrics, _ = evaluate_palette(palette, held, k=k, sampling=sampling, seed=seed, progress=True)
     metrics["sampler"] = sampling.sampler
-    metrics["steps"] = sampling.steps if sampling.sampler == "ddim" else palette.schedule.num_timesteps
+    metrics["steps"] = sampling.steps
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

@@ -127,8 +127,9 @@ class SamplerConfig:
     """How candidates are sampled.
 
     Attributes:
-        sampler: ``"ddim"`` (deterministic, ``steps`` model calls) or ``"ddpm"`` (all ``T`` steps).
-        steps: DDIM steps.
+        sampler: ``"ddim"`` (deterministic) or ``"ddpm"`` (ancestral, stochastic).
+        steps: model calls of either sampler; DDPM with ``steps`` below the schedule's
+            ``num_timesteps`` runs a respaced chain (:func:`~pidcrl.palette.diffusion.ddpm_sample`).
         clip_x0: clip the predicted clean image to ``[-1, 1]`` (DDIM recomputes the noise from it).
         bf16: run the network under bf16 autocast where the CPU supports bf16 natively
             (:func:`cpu_has_bf16`; elsewhere fp32).

@@ -118,4 +118,4 @@ class PaletteInpainting(StatelessTransform):
         s = self.sampling or self.palette.config.sampling
         g = self.geometry
         return (f"{type(self).__name__}(maze={self.palette.spec.name}, k={self.k}, image={g.height}x{g.width}, "
-                f"sampler={s.sampler}, steps={s.steps if s.sampler == 'ddim' else self.palette.schedule.num_timesteps})")
+                f"sampler={s.sampler}, steps={s.steps})")
