@@ -194,12 +194,13 @@ def test_recipes_project_to_free_leaves_the_other_selectors_usable():
     recipe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(recipe)
     assert recipe.RECIPE.rl.pidcrl.project_to_free
+    env, agent, nets = agent_networks()
+    episodes = env.rollout(10, agent.actor)
     for selector in ("aim", "q", "aim_q"):
         cfg = recipe.RECIPE.train_config("pidcrl", seed=0, overrides=[f"pidcrl.selector={selector}"])
         cfg.validate()
-        env, agent, nets = agent_networks()
         cur = PIDCRL(U, PIDCRLConfig(k=2, selector=selector, project_to_free=True), seed=0)
-        assert cur.next_goals(env.rollout(10, agent.actor), nets).shape == (2, 2)
+        assert cur.next_goals(episodes, nets).shape == (2, 2)
 
 
 def test_twin_q_matches_sac_loss_q_values():
