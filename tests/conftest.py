@@ -42,3 +42,19 @@ def scripted_action(obs: np.ndarray, target: np.ndarray) -> np.ndarray:
     aligned = abs(wrap_angle(np.arctan2(dy, dx) - (heading + turn))) < 0.3
     forward = min(1.0, float(np.hypot(dx, dy))) if aligned else 0.0
     return np.array([forward, turn], dtype=np.float32)
+
+
+@pytest.fixture
+def unshipped_maze():
+    """A maze registered for the test (gymnasium-robotics' medium maze) for which pidcrl ships no
+    Palette checkpoint; unregistered afterwards."""
+    import gymnasium as gym
+    from gymnasium_robotics.envs.maze.maps import MEDIUM_MAZE
+
+    from pidcrl.mazes import register_maze
+
+    spec = register_maze(MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=50))
+    yield spec
+    MAZES.pop(spec.name, None)
+    for key in [k for k in gym.registry if k.startswith(f"pidcrl/{spec.name}")]:
+        gym.registry.pop(key)

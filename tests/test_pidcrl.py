@@ -221,12 +221,12 @@ def test_twin_q_matches_sac_loss_q_values():
     torch.testing.assert_close(q, torch.stack(expected, -1))
 
 
-def test_pidcrl_config_errors(checkpoint):
+def test_pidcrl_config_errors(checkpoint, unshipped_maze):
     with pytest.raises(ConfigError, match="unknown pidcrl.selector"):
         PIDCRLConfig(selector="best").validate()
     with pytest.raises(ConfigError, match="does not exist"):
         PIDCRLConfig(checkpoint="/no/such/palette.pt").validate()
     with pytest.raises(ConfigError, match="pidcrl.k must be an integer >= 1"):
         PIDCRLConfig(k=0).validate()
-    with pytest.raises(PaletteCheckpointError, match="ships no Palette checkpoint for PointSpiralMaze"):
-        make_curriculum("pidcrl", MAZES["PointSpiralMaze"], pidcrl=PIDCRLConfig())
+    with pytest.raises(PaletteCheckpointError, match="ships no Palette checkpoint for MediumTest"):
+        make_curriculum("pidcrl", unshipped_maze, pidcrl=PIDCRLConfig())

@@ -400,8 +400,7 @@ def palettes(tmp_path_factory):
     umaze = _palette_checkpoint(folder, "PointUMaze")
     torn = folder / "torn.pt"
     torn.write_bytes(umaze.read_bytes()[:500])
-    return {"umaze": umaze, "spiral": _palette_checkpoint(folder, "PointSpiralMaze"), "torn": torn,
-            "missing": folder / "missing.pt"}
+    return {"umaze": umaze, "torn": torn, "missing": folder / "missing.pt"}
 
 
 # name: (recipe, the bad start's extra arguments, the corrected command's, the message)
@@ -412,20 +411,26 @@ FAILED_STARTS = {
     "missing checkpoint": ("point_umaze", ["--checkpoint", "{missing}"], ["--checkpoint", "{umaze}"], "does not exist"),
     "unreadable checkpoint": ("point_umaze", ["--checkpoint", "{torn}"], ["--checkpoint", "{umaze}"],
                               "unreadable.*truncated"),
-    "maze without a shipped model": ("point_spiralmaze", [], ["--checkpoint", "{spiral}"],
-                                     "ships no Palette checkpoint for PointSpiralMaze"),
+    # a maze registered for the test (``unshipped_maze``), with a model trained for it as the fix
+    "maze without a shipped model": ("MediumTest", [], ["--checkpoint", "{unshipped}"],
+                                     "ships no Palette checkpoint for MediumTest"),
 }
 
 
 @pytest.mark.parametrize("case", list(FAILED_STARTS))
-def test_a_failed_start_writes_nothing_and_the_corrected_command_runs_in_its_dir(case, palettes, tmp_path, capsys):
+def test_a_failed_start_writes_nothing_and_the_corrected_command_runs_in_its_dir(case, palettes, tmp_path, capsys,
+                                                                                 unshipped_maze):
     import importlib
 
-    from pidcrl.recipe import run_recipe
+    from pidcrl.recipe import Recipe, run_recipe
 
     sys.path.insert(0, str(ROOT / "recipes"))
     name, bad, good, message = FAILED_STARTS[case]
-    recipe = importlib.import_module(name).RECIPE
+    if name == unshipped_maze.name:
+        recipe = Recipe(rl=TrainConfig(maze=name))
+        palettes = dict(palettes, unshipped=_palette_checkpoint(tmp_path, name))
+    else:
+        recipe = importlib.import_module(name).RECIPE
     out = tmp_path / "x"
     argv = ["pidcrl", "--out", str(out)] + START
     with pytest.raises(SystemExit) as exit_:

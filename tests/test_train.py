@@ -9,7 +9,7 @@ import torch
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint
 from pidcrl.cli import main
-from pidcrl.recipe import run_recipe
+from pidcrl.recipe import Recipe, run_recipe
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.dataset import load_trajectories
 from pidcrl.agent import make_sac_agent
@@ -160,18 +160,16 @@ def test_recipe_runs_every_registered_curriculum_as_a_phase_or_with_set_curricul
     assert "| hgg |" in report and "| alp_gmm |" in report and (root / "report" / "goals_hgg.png").exists()
 
 
-def test_recipe_phase_errors(tmp_path, capsys):
+def test_recipe_phase_errors(tmp_path, capsys, unshipped_maze):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_nmaze
 
     with pytest.raises(SystemExit):
         run_recipe(point_nmaze.RECIPE, recipe_argv("palette", tmp_path))
     assert "run the `teacher` phase first" in capsys.readouterr().err
-    import point_spiralmaze
-
-    with pytest.raises(SystemExit):  # PointSpiralMaze has no shipped Palette checkpoint
-        run_recipe(point_spiralmaze.RECIPE, recipe_argv("pidcrl", tmp_path))
-    assert "ships no Palette checkpoint for PointSpiralMaze" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a maze pidcrl ships no Palette checkpoint for
+        run_recipe(Recipe(rl=TrainConfig(maze=unshipped_maze.name)), recipe_argv("pidcrl", tmp_path))
+    assert "ships no Palette checkpoint for MediumTest" in capsys.readouterr().err
 
 
 def test_cli_reports_bad_input(capsys):
