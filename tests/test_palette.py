@@ -123,6 +123,11 @@ def _numpy_schedule(cfg):
     return betas, np.cumprod(1.0 - betas)
 
 
+def _trailing_timesteps(T, steps):
+    """diffusers' "trailing" spacing, ``round(arange(T, 0, -T / S)) - 1``, in numpy."""
+    return (np.round(np.arange(T, 0, -T / steps)).astype(np.int64) - 1).tolist()
+
+
 def _sampler_inputs(seed):
     g = torch.Generator().manual_seed(seed)
     known = torch.rand((2, 3, 4, 4), generator=g, dtype=torch.float64) * 2 - 1
@@ -145,7 +150,7 @@ def test_ddim_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0):
                       clip_x0=clip_x0)
 
     _, abar = _numpy_schedule(cfg)
-    ts = (np.round(np.arange(T, 0, -T / steps)).astype(np.int64) - 1).tolist()
+    ts = _trailing_timesteps(T, steps)
     m, k = mask.expand_as(known).numpy(), known.numpy()
     x = np.where(m, torch.randn(known.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64).numpy(), k)
     assert [int(t[0]) for _, t in model.calls] == ts == [49, 42, 35, 28, 20, 13, 6]
@@ -208,7 +213,7 @@ def test_respaced_ddpm_feeds_the_model_the_closed_form_x_t_at_every_step(clip_x0
                       clip_x0=clip_x0)
 
     _, abar = _numpy_schedule(cfg)
-    ts = (np.round(np.arange(T, 0, -T / steps)).astype(np.int64) - 1).tolist()
+    ts = _trailing_timesteps(T, steps)
     g = torch.Generator().manual_seed(9)
     draw = lambda: torch.randn(known.shape, generator=g, dtype=torch.float64).numpy()  # noqa: E731
     m, k = mask.expand_as(known).numpy(), known.numpy()
