@@ -144,6 +144,21 @@ def test_recipe_pipeline_end_to_end(tmp_path):
         run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--seed", "1"))
 
 
+@pytest.mark.parametrize("name", ["point_nmaze", "point_spiralmaze"])
+def test_every_maze_recipe_runs_pidcrl_out_of_the_box_with_its_shipped_model(tmp_path, name):
+    import importlib
+
+    from pidcrl.curricula import shipped_checkpoint
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
+    recipe = importlib.import_module(name).RECIPE
+    (eval_csv,) = run_recipe(recipe, recipe_argv("pidcrl", tmp_path, "--set", "pidcrl.k=2"))
+    run = eval_csv.parent
+    assert json.loads((run / "config.json").read_text())["pidcrl"]["checkpoint"] == ""  # the shipped one
+    assert shipped_checkpoint(get_maze(recipe.maze)).is_file()
+    assert json.loads((run / "summary.json").read_text())["curriculum_stats"]["calls"] >= 2
+
+
 def test_recipe_runs_every_registered_curriculum_as_a_phase_or_with_set_curriculum(tmp_path):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_umaze
