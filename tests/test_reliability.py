@@ -408,6 +408,8 @@ FAILED_STARTS = {
     "agent.lr=-1": ("point_umaze", ["--set", "agent.lr=-1"], [], r"agent.lr must be a finite number > 0, got -1.0"),
     "agent.lr=nan": ("point_umaze", ["--set", "agent.lr=nan"], [], r"agent.lr must be a finite number > 0, got nan"),
     "--seed -3": ("point_umaze", ["--seed", "-3"], [], r"seed must be an integer in \[0, 4294967295\], got -3"),
+    "pidcrl.steps above the model's": ("point_umaze", ["--set", "pidcrl.steps=5000"], [],
+                                       r"pidcrl.steps must be an integer in \[1, 1000\], got 5000"),
     "missing checkpoint": ("point_umaze", ["--checkpoint", "{missing}"], ["--checkpoint", "{umaze}"], "does not exist"),
     "unreadable checkpoint": ("point_umaze", ["--checkpoint", "{torn}"], ["--checkpoint", "{umaze}"],
                               "unreadable.*truncated"),

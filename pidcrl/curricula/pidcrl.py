@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from pidcrl.curricula.base import AgentNetworks, Curriculum
 from pidcrl.mazes import MazeSpec
 from pidcrl.overrides import AT_LEAST_ONE, FINITE, NON_NEGATIVE, ConfigError, check_numbers
-from pidcrl.palette.model import PaletteCheckpointError, load_palette
+from pidcrl.palette.model import PaletteCheckpointError, check_sampler, load_palette
 from pidcrl.transforms.goal_selection import SELECTORS, make_selector
 from pidcrl.transforms.heatmap import TrajectoryHeatmap
 from pidcrl.transforms.palette import PaletteInpainting
@@ -121,6 +121,7 @@ class PIDCRL(Curriculum):
         if cfg.channels_last:
             palette.network = palette.network.to(memory_format=torch.channels_last)
         sampling = palette.config.sampling.with_overrides(sampler=cfg.sampler, steps=cfg.steps)
+        check_sampler(sampling, palette.schedule.num_timesteps, prefix="pidcrl.")  # before the run writes a file
         self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
                                          footprint=palette.config.footprint)
         self.inpainting = PaletteInpainting(palette, spec=spec, k=cfg.k, sampling=sampling, seed=seed)

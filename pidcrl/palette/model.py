@@ -29,7 +29,7 @@ from pidcrl.palette.diffusion import NoiseSchedule, ScheduleConfig, sample
 from pidcrl.palette.unet import PaletteUNet, UNetConfig
 
 __all__ = ["MaskConfig", "MASK_PRESETS", "SamplerConfig", "PaletteConfig", "Palette", "load_palette", "PaletteCheckpointError",
-           "CHECKPOINT_FORMAT", "cpu_has_bf16", "use_bf16"]
+           "CHECKPOINT_FORMAT", "cpu_has_bf16", "use_bf16", "check_sampler"]
 
 CHECKPOINT_FORMAT = "pidcrl-palette"
 CHECKPOINT_VERSION = 1
@@ -229,7 +229,7 @@ class PaletteConfig:
             raise ConfigError(f"resolution={self.resolution} must be a positive multiple of {max(d, 8)} "
                               f"(the UNet halves the image {len(self.unet.channel_mult) - 1} times and the "
                               f"geometry rounds sides to multiples of 8); try {max(8, 8 * round(self.resolution / 8))}")
-        _check_sampler(self.sampling, self.schedule.num_timesteps)
+        check_sampler(self.sampling, self.schedule.num_timesteps)
         self.mask.validate()
         check_device(self.device)
         return self
@@ -247,10 +247,12 @@ def use_bf16(requested: bool, device="cpu") -> bool:
     return bool(requested) and bf16_native(device)
 
 
-def _check_sampler(s: SamplerConfig, num_timesteps: int) -> None:
-    check_numbers(s, "sampling.", steps=Range(1, num_timesteps))
+def check_sampler(s: SamplerConfig, num_timesteps: int, *, prefix: str = "sampling.") -> None:
+    """Checks sampler settings against a model's schedule; raises ``ConfigError`` naming the key
+    (``prefix`` + ``steps`` / ``sampler``) and the fix."""
+    check_numbers(s, prefix, steps=Range(1, num_timesteps))
     if s.sampler not in ("ddim", "ddpm"):
-        raise ConfigError(f"sampling.sampler must be 'ddim' or 'ddpm', got {s.sampler!r}")
+        raise ConfigError(f"{prefix}sampler must be 'ddim' or 'ddpm', got {s.sampler!r}")
 
 
 def maze_signature(spec: MazeSpec) -> dict[str, Any]:
@@ -318,7 +320,7 @@ class Palette:
         """Inpaints ``heatmaps`` ``[B, 3, H, W]`` under ``masks`` ``[B, k, 1, H, W]`` (all ``B * k``
         images in one batch) -> ``[B, k, 3, H, W]``."""
         s = sampling or self.config.sampling
-        _check_sampler(s, self.schedule.num_timesteps)
+        check_sampler(s, self.schedule.num_timesteps)
         B, k = masks.shape[:2]
         H, W = self.geometry.shape
         if tuple(heatmaps.shape[-2:]) != (H, W):
