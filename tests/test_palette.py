@@ -538,10 +538,10 @@ def test_shipped_checkpoints_load_with_their_masks_and_propose_goals():
     out = n.propose(n.heatmaps(episodes["positions"]), k=4, generator=torch.Generator().manual_seed(0))
     assert out["goals"].shape == (4, 4, 2) and out["valid"].any(1).all()
     spiral = load_palette(shipped_checkpoint(MAZES["PointSpiralMaze"]), "PointSpiralMaze")
-    assert spiral.config.mask == MaskConfig.preset("reference") and spiral.config.max_step == 0  # never succeeded
+    assert spiral.config.mask == MaskConfig.preset("reference") and spiral.config.max_step == 797_000  # first success
     episodes = load_trajectories(Path(__file__).parents[1] / "data" / "teacher" / "PointSpiralMaze-outpace-seed0")
-    assert len(episodes) == 3003
-    out = spiral.propose(spiral.heatmaps(episodes[2000::250]["positions"]), k=8, generator=torch.Generator().manual_seed(0))
+    assert len(episodes) == 4357
+    out = spiral.propose(spiral.heatmaps(episodes[2000:3250:250]["positions"]), k=8, generator=torch.Generator().manual_seed(0))
     assert out["goals"].shape == (5, 8, 2) and out["valid"].any(1).all()
 
 
