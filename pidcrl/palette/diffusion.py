@@ -181,7 +181,7 @@ def ddpm_sample(
         ``[B, C, H, W]``: the inpainted images (unmasked pixels equal to ``known``).
     """
     T = schedule.num_timesteps
-    ts = list(range(T - 1, -1, -1)) if steps is None or steps == T else ddim_timesteps(T, steps)
+    ts = ddim_timesteps(T, steps or T)  # with every step, trailing spacing is T - 1, ..., 0
     mask, cond, x = _begin(known, mask, generator)
     betas = schedule.betas
     ac = schedule.alphas_cumprod
