@@ -5,8 +5,8 @@ import os
 # MuJoCo picks its OpenGL back-end when it is first imported: headless EGL unless told otherwise.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pidcrl.mazes import MAZES, MazeSpec, get_maze, register_maze
+from pidcrl.mazes import MAZES, MazeSpec, get_maze, register_maze, unregister_maze
 from pidcrl import envs as envs  # registers the gymnasium ids
 
 __version__ = "0.1.0"
-__all__ = ["MAZES", "MazeSpec", "get_maze", "register_maze", "envs", "__version__"]
+__all__ = ["MAZES", "MazeSpec", "get_maze", "register_maze", "unregister_maze", "envs", "__version__"]

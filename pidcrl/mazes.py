@@ -16,7 +16,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["MazeSpec", "MAZES", "ON_REGISTER", "get_maze", "register_maze", "parse_rows"]
+__all__ = ["MazeSpec", "MAZES", "ON_REGISTER", "ON_UNREGISTER", "get_maze", "register_maze", "unregister_maze",
+           "parse_rows"]
 
 Cell = int | str
 
@@ -306,6 +307,8 @@ MAZES: dict[str, MazeSpec] = {}
 #: rather than an import of :mod:`pidcrl.envs` here keeps this module the bottom layer: it knows
 #: nothing of gymnasium, and the paper's mazes below register before any env module exists.
 ON_REGISTER: list[Callable[[MazeSpec], None]] = []
+#: Functions called with every maze :func:`unregister_maze` removes (the same arrangement).
+ON_UNREGISTER: list[Callable[[MazeSpec], None]] = []
 
 
 def register_maze(spec: MazeSpec, *, overwrite: bool = False) -> MazeSpec:
@@ -319,6 +322,21 @@ def register_maze(spec: MazeSpec, *, overwrite: bool = False) -> MazeSpec:
         raise ValueError(f"a different maze named {spec.name!r} is already registered; pass overwrite=True")
     MAZES[spec.name] = spec
     for hook in ON_REGISTER:
+        hook(spec)
+    return spec
+
+
+def unregister_maze(name: str) -> MazeSpec:
+    """Removes the maze ``name`` from :data:`MAZES` and its gymnasium ids (through
+    :data:`ON_UNREGISTER`); the inverse of :func:`register_maze`, for a maze added for a while
+    (a notebook, a test).
+
+    Raises:
+        ValueError: for an unknown name (as :func:`get_maze`).
+    """
+    spec = get_maze(name)
+    del MAZES[spec.name]
+    for hook in ON_UNREGISTER:
         hook(spec)
     return spec
 

@@ -48,13 +48,10 @@ def scripted_action(obs: np.ndarray, target: np.ndarray) -> np.ndarray:
 def unshipped_maze():
     """A maze registered for the test (gymnasium-robotics' medium maze) for which pidcrl ships no
     Palette checkpoint; unregistered afterwards."""
-    import gymnasium as gym
     from gymnasium_robotics.envs.maze.maps import MEDIUM_MAZE
 
-    from pidcrl.mazes import register_maze
+    from pidcrl.mazes import register_maze, unregister_maze
 
     spec = register_maze(MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=50))
     yield spec
-    MAZES.pop(spec.name, None)
-    for key in [k for k in gym.registry if k.startswith(f"pidcrl/{spec.name}")]:
-        gym.registry.pop(key)
+    unregister_maze(spec.name)

@@ -73,11 +73,13 @@ def test_register_maze_registers_its_gymnasium_ids():
     import gymnasium as gym
 
     from pidcrl.envs.torchrl_env import make_env
-    from pidcrl.mazes import register_maze
+    from pidcrl.mazes import register_maze, unregister_maze
 
     spec = MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=50)
+    registered = False
     try:
         register_maze(spec)
+        registered = True
         env = gym.make("pidcrl/MediumTest-v0")
         obs, _ = env.reset(seed=0)
         assert obs["desired_goal"].tolist() == list(spec.goal) and env.spec.max_episode_steps == 50
@@ -87,9 +89,16 @@ def test_register_maze_registers_its_gymnasium_ids():
         # re-registered with another horizon, the gymnasium id follows
         register_maze(MazeSpec.from_maze_map(MEDIUM_MAZE, name="MediumTest", horizon=70), overwrite=True)
         assert gym.make("pidcrl/MediumTest-v0").spec.max_episode_steps == 70
+        # unregistered, the maze and its gymnasium id are gone; the paper's mazes stay
+        assert unregister_maze("pidcrl/MediumTest-v0").horizon == 70
+        registered = False
+        assert "MediumTest" not in MAZES and "pidcrl/MediumTest-v0" not in gym.registry
+        assert "pidcrl/PointUMaze-v0" in gym.registry
+        with pytest.raises(ValueError, match="unknown maze 'MediumTest'"):
+            unregister_maze("MediumTest")
     finally:
-        MAZES.pop("MediumTest", None)
-        gym.registry.pop("pidcrl/MediumTest-v0", None)
+        if registered:
+            unregister_maze("MediumTest")
 
 
 def test_nearest_free_point_on_the_u_wall():

@@ -2,7 +2,8 @@
 
 Importing this module registers ``pidcrl/<MazeName>-v0`` with gymnasium for every maze in
 :data:`pidcrl.mazes.MAZES` (single env, and a native vector env for ``gym.make_vec``), and for
-every maze :func:`pidcrl.mazes.register_maze` adds afterwards.
+every maze :func:`pidcrl.mazes.register_maze` adds afterwards (and removes the ids of a maze
+:func:`pidcrl.mazes.unregister_maze` removes).
 """
 
 from __future__ import annotations
@@ -10,10 +11,10 @@ from __future__ import annotations
 import gymnasium as gym
 
 from pidcrl.envs.point_maze import PointMazeEnv, PointMazeSim, PointMazeVectorEnv, goal_distance
-from pidcrl.mazes import MAZES, ON_REGISTER, MazeSpec
+from pidcrl.mazes import MAZES, ON_REGISTER, ON_UNREGISTER, MazeSpec
 
 __all__ = ["PointMazeEnv", "PointMazeSim", "PointMazeVectorEnv", "goal_distance", "register_gym_env", "register_gym_envs",
-           "env_id"]
+           "unregister_gym_env", "env_id"]
 
 
 def env_id(maze: str | MazeSpec) -> str:
@@ -38,6 +39,11 @@ def register_gym_env(spec: MazeSpec) -> None:
     )
 
 
+def unregister_gym_env(spec: MazeSpec) -> None:
+    """Removes ``pidcrl/<name>-v0`` of ``spec`` from gymnasium's registry, if it is there."""
+    gym.registry.pop(env_id(spec), None)
+
+
 def register_gym_envs() -> None:
     """Registers every maze of :data:`~pidcrl.mazes.MAZES` with gymnasium (idempotent)."""
     for spec in MAZES.values():
@@ -46,3 +52,4 @@ def register_gym_envs() -> None:
 
 register_gym_envs()
 ON_REGISTER.append(register_gym_env)  # and every maze registered from now on
+ON_UNREGISTER.append(unregister_gym_env)
