@@ -9,7 +9,7 @@ from pidcrl.curricula import PIDCRL, AgentNetworks, PIDCRLConfig, make_curriculu
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.mazes import MAZES
 from pidcrl.overrides import ConfigError
-from pidcrl.palette import Palette, PaletteCheckpointError, PaletteConfig, ScheduleConfig, UNetConfig
+from pidcrl.palette import Palette, PaletteCheckpointError, PaletteConfig, SamplerConfig, ScheduleConfig, UNetConfig
 from pidcrl.transforms import PaletteInpainting, TrajectoryHeatmap
 from pidcrl.transforms.goal_selection import AverageSelection, twin_q_over_trajectory
 
@@ -79,6 +79,12 @@ def test_inpainting_refuses_mismatched_maze_and_geometry(checkpoint, tmp_path):
         env.reset()
     with pytest.raises(ValueError, match="k must be >= 1"):
         PaletteInpainting(checkpoint, k=0)
+    # a sampler override the model cannot run is refused at construction, not at the first call
+    with pytest.raises(ConfigError, match=r"sampling.steps must be .*10"):
+        PaletteInpainting(checkpoint, sampling=SamplerConfig(steps=11))
+    with pytest.raises(ConfigError, match="sampling.sampler must be 'ddim' or 'ddpm'"):
+        PaletteInpainting(checkpoint, sampling=SamplerConfig(sampler="euler"))
+    assert PaletteInpainting(checkpoint, sampling=SamplerConfig(steps=10, sampler="ddpm")).sampling.steps == 10
 
 
 # ------------------------------------------------------------------ PIDCRL curriculum

@@ -11,7 +11,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from pidcrl.image import MarkerStatus
 from pidcrl.mazes import MazeSpec, get_maze
-from pidcrl.palette.model import Palette, PaletteCheckpointError, SamplerConfig, load_palette
+from pidcrl.palette.model import Palette, PaletteCheckpointError, SamplerConfig, check_sampler, load_palette
 from pidcrl.transforms.heatmap import StatelessTransform
 
 __all__ = ["PaletteInpainting"]
@@ -42,6 +42,8 @@ class PaletteInpainting(StatelessTransform):
 
     Raises:
         PaletteCheckpointError: missing, unreadable or mismatched checkpoint.
+        ConfigError: a ``sampling`` override the model cannot run (more steps than its timesteps,
+            an unknown sampler).
     """
 
     def __init__(
@@ -65,6 +67,8 @@ class PaletteInpainting(StatelessTransform):
         self.palette = palette if isinstance(palette, Palette) else load_palette(palette)
         if spec is not None:
             self.palette.check_compatible(get_maze(spec))
+        if sampling is not None:
+            check_sampler(sampling, self.palette.schedule.num_timesteps)  # now, not at the first call
         self.k = int(k)
         self.images_key = images_key
         self.sampling = sampling
