@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: setup
-	$(BIN)/python recipes/point_umaze.py pidcrl --steps 5000 --out runs/demo --overwrite
+	$(BIN)/python recipes/point_umaze.py pidcrl --steps 5000 --out runs/demo --overwrite \
+		--set agent.hidden=256,256 --set agent.batch_size=256
 
 test: setup
 	$(BIN)/python -m pytest tests

@@ -1,6 +1,6 @@
 """The curriculum beside the learner: PIDCRL runs with and without ``overlap_curriculum``, side by side.
 
-    python benchmarks/overlap.py [--steps 6000] [--recipe point_umaze] [--checkpoint PATH]
+    python benchmarks/overlap.py [--steps 6000] [--recipe point_umaze] [--checkpoint PATH] [--set KEY=VALUE ...]
 
 Each run is the recipe's PIDCRL run (``recipes/<recipe>.py``: its agent, AIM and evaluation every
 1,000 steps) with the average selector, the maze's shipped Palette model unless ``--checkpoint``
@@ -43,6 +43,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", default="", help="Palette checkpoint (default: the maze's shipped one)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the run without overlap")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a TrainConfig override for both runs (repeatable), e.g. agent.hidden=256,256")
     args = parser.parse_args()
     from pidcrl.train import train  # after argparse: --help stays fast
 
@@ -53,7 +55,7 @@ def main() -> None:
     for overlap in (False, True):
         cfg = recipe.train_config("pidcrl", seed=args.seed, checkpoint=args.checkpoint, overrides=[
             f"total_steps={args.steps}", f"num_threads={args.threads}", "checkpoint_every=0",
-            "pidcrl.selector=average", f"overlap_curriculum={str(overlap).lower()}"])
+            "pidcrl.selector=average", f"overlap_curriculum={str(overlap).lower()}", *args.set])
         with tempfile.TemporaryDirectory() as tmp:
             run_dir = Path(tmp) / "run"
             t0 = time.perf_counter()

@@ -57,14 +57,16 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10_000, help="env steps of each run (default %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="learner threads, num_threads (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a TrainConfig override for every run (repeatable), e.g. agent.hidden=256,256")
     args = parser.parse_args()
     print(describe())  # every figure below is of this CPU
     print(f"commit {_commit()}; PointUMaze PIDCRL (recipe settings), {args.steps} steps, num_threads={args.threads}, "
-          f"seed {args.seed}", flush=True)
+          f"seed {args.seed}" + (f", overrides {' '.join(args.set)}" if args.set else ""), flush=True)
     base = None
     for name, run, extra in RUNS:
         cfg = RECIPE.train_config("pidcrl", seed=args.seed, overrides=[
-            f"total_steps={args.steps}", f"num_threads={args.threads}", "checkpoint_every=0", *extra])
+            f"total_steps={args.steps}", f"num_threads={args.threads}", "checkpoint_every=0", *args.set, *extra])
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
             run(cfg, Path(tmp) / "run", progress=False)
