@@ -121,7 +121,9 @@ class PIDCRL(Curriculum):
         if cfg.channels_last:
             palette.network = palette.network.to(memory_format=torch.channels_last)
         sampling = palette.config.sampling.with_overrides(sampler=cfg.sampler, steps=cfg.steps)
-        check_sampler(sampling, palette.schedule.num_timesteps, prefix="pidcrl.")  # before the run writes a file
+        # PaletteInpainting checks this too, as sampling.*; checked here first so that the message names
+        # the keys the user set (pidcrl.steps, pidcrl.sampler)
+        check_sampler(sampling, palette.schedule.num_timesteps, prefix="pidcrl.")
         self.heatmap = TrajectoryHeatmap(palette.geometry, in_key=("next", "achieved_goal"),
                                          footprint=palette.config.footprint)
         self.inpainting = PaletteInpainting(palette, spec=spec, k=cfg.k, sampling=sampling, seed=seed)
