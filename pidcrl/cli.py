@@ -135,6 +135,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           "'PIDCRL (reference)=docs/results/reference/nmaze__mean__*.csv' (repeatable)")
     p_report.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL_A", "LABEL_B"),
                           help="rank-test two labels' steps to success 1.0 (Mann-Whitney U; repeatable)")
+    p_report.add_argument("--goal-window", type=int, default=None, metavar="STEPS",
+                          help="width of the curriculum-goal table's step windows (default: the narrowest of "
+                          "1k, 2k, 5k, 10k, ... that covers the longest run in at most 8 windows)")
 
     p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
                                "between the results markers of its document",
@@ -203,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     out[label] = directory
                 return out
 
-            print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare])}")
+            print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare], goal_window=args.goal_window)}")
         elif args.command == "results":
             from pidcrl.results import write_results
 

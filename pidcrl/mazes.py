@@ -213,30 +213,56 @@ class MazeSpec:
                 segs.append(((fx - tx, fy - ty), (fx + tx, fy + ty)))
         return np.asarray(segs, dtype=np.float64).reshape(-1, 2, 2)
 
-    def cell_path(self) -> np.ndarray:
-        """Centres ``[K, 2]`` of a shortest 4-connected cell path from the start's cell to the
-        goal's cell (breadth-first search over free cells)."""
+    def cell_distances(self, point) -> np.ndarray:
+        """Steps ``[rows, cols]`` of a shortest 4-connected path over free cells from the cell of
+        ``point`` ``(x, y)`` to every cell (breadth-first search); ``-1`` for walls and cells that
+        cannot be reached."""
         from collections import deque
 
-        start = tuple(int(v) for v in self.cell_of(np.asarray(self.start)))
-        goal = tuple(int(v) for v in self.cell_of(np.asarray(self.goal)))
         rows, cols = self.shape
-        prev, queue = {start: None}, deque([start])
-        while queue and goal not in prev:
+        dist = np.full((rows, cols), -1, dtype=np.int64)
+        origin = tuple(int(v) for v in self.cell_of(np.asarray(point, dtype=np.float64)))
+        if not (0 <= origin[0] < rows and 0 <= origin[1] < cols) or self._walls[origin]:
+            return dist
+        dist[origin] = 0
+        queue = deque([origin])
+        while queue:
             cur = queue.popleft()
             for di, dj in ((0, 1), (0, -1), (1, 0), (-1, 0)):
                 nxt = (cur[0] + di, cur[1] + dj)
-                if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not self._walls[nxt] and nxt not in prev:
-                    prev[nxt] = cur
+                if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not self._walls[nxt] and dist[nxt] < 0:
+                    dist[nxt] = dist[cur] + 1
                     queue.append(nxt)
-        if goal not in prev:
+        return dist
+
+    def cell_path(self) -> np.ndarray:
+        """Centres ``[K, 2]`` of a shortest 4-connected cell path from the start's cell to the
+        goal's cell (down the goal's :meth:`cell_distances` from the start)."""
+        to_goal = self.cell_distances(self.goal)
+        cur = tuple(int(v) for v in self.cell_of(np.asarray(self.start)))
+        if to_goal[cur] < 0:
             raise ValueError(f"maze {self.name!r}: no free path from the start to the goal")
-        path, cur = [], goal
-        while cur is not None:
+        rows, cols = self.shape
+        path = [cur]
+        while to_goal[cur] > 0:
+            cur = next(n for n in ((cur[0], cur[1] + 1), (cur[0], cur[1] - 1), (cur[0] + 1, cur[1]), (cur[0] - 1, cur[1]))
+                       if 0 <= n[0] < rows and 0 <= n[1] < cols and to_goal[n] == to_goal[cur] - 1)
             path.append(cur)
-            cur = prev[cur]
-        path = np.array(path[::-1])
+        path = np.array(path)
         return self.cell_center(path[:, 0], path[:, 1])
+
+    def path_progress(self, points: np.ndarray) -> np.ndarray:
+        """How far along the maze from the start towards the final goal ``points`` ``[..., 2]``
+        lie: ``1 - steps(cell, goal) / steps(start, goal)`` in cell steps of :meth:`cell_distances`,
+        0 in the start's cell and 1 in the goal's (negative beyond the start, in a branch farther
+        from the goal); NaN for a point in a wall or off the map."""
+        to_goal = self.cell_distances(self.goal)
+        whole = to_goal[tuple(int(v) for v in self.cell_of(np.asarray(self.start)))]
+        row, col = self.cell_of(points)
+        rows, cols = self.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        steps = np.where(inside, to_goal[np.clip(row, 0, rows - 1), np.clip(col, 0, cols - 1)], -1)
+        return np.where(steps >= 0, 1.0 - steps / max(whole, 1), np.nan)
 
     # ------------------------------------------------------------ factories
     @classmethod

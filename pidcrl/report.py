@@ -16,9 +16,13 @@ from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, read_csv_columns
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
-           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "write_report", "report_tables"]
+           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report",
+           "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
+# widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
+GOAL_WINDOWS = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000)
+MAX_GOAL_WINDOWS = 8
 
 
 def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | None:
@@ -88,9 +92,71 @@ def rank_test(a: Sequence[float | None], b: Sequence[float | None]) -> dict[str,
     return {"u": float(res.statistic), "p": float(res.pvalue), "n_a": len(x), "n_b": len(y)}
 
 
+def _steps_k(step: float) -> str:
+    return "0" if step == 0 else (f"{step / 1e6:g}M" if step >= 1e6 else f"{step / 1000:g}k")
+
+
+def goal_window_table(runs: dict[str, Sequence[Path]], *, window: int | None = None) -> list[str]:
+    """Where each method's curriculum put its goals and how many its agent reached, per window of
+    steps: from the ``curriculum.csv`` beside each ``eval.csv`` (runs without one are left out),
+    for each window the share of that window's episode goals the agent reached and the mean
+    progress of those goals towards the maze's final goal, each averaged over the seeds whose run lasts
+    into the window. Progress is :meth:`pidcrl.mazes.MazeSpec.path_progress`: how far along the
+    maze from the start to the final goal a goal lies, 0 % at the start and 100 % at the goal.
+
+    Args:
+        runs: label -> the ``eval.csv`` files of its seeds (:func:`find_runs`).
+        window: the window's width in steps; ``None`` takes the narrowest of :data:`GOAL_WINDOWS`
+            that covers the longest run in at most :data:`MAX_GOAL_WINDOWS` windows.
+
+    Returns:
+        Markdown lines (a caption and a table), empty when no run has a ``curriculum.csv``.
+    """
+    if window is not None and window <= 0:
+        raise ValueError(f"the goal window must be a positive number of steps, not {window}")
+    per_label: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    for label, paths in runs.items():
+        for p in paths:
+            run = Path(p).parent
+            if not (run / "curriculum.csv").is_file() or not (run / "config.json").is_file():
+                continue
+            cols = read_csv_columns(run / "curriculum.csv")
+            if not cols or not len(cols["step"]):
+                continue
+            spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
+            progress = spec.path_progress(np.stack([cols["goal_x"], cols["goal_y"]], -1))
+            per_label.setdefault(label, []).append((cols["step"], cols["reached"], progress))
+    if not per_label:
+        return []
+    longest = max(steps.max() for seeds in per_label.values() for steps, _, _ in seeds)
+    if window is None:
+        window = next((w for w in GOAL_WINDOWS if np.ceil(longest / w) <= MAX_GOAL_WINDOWS), GOAL_WINDOWS[-1])
+    n = int(np.ceil(longest / window))
+    edges = [k * window for k in range(n + 1)]
+    lines = ["", f"Curriculum goals per {window:,}-step window (from each run's `curriculum.csv`, mean over the seeds): "
+             "the share of the episodes' goals the agent reached / how far along the maze from the start to the final "
+             "goal they lie on average (0 % in the start's cell, 100 % in the goal's); "
+             "in brackets the number of seeds where not all of them last into the window:", "",
+             "| method | " + " | ".join(f"{_steps_k(a)}-{_steps_k(b)}" for a, b in zip(edges, edges[1:])) + " |",
+             "|---|" + "---|" * n]
+    for label, seeds in per_label.items():
+        cells = []
+        for a, b in zip(edges, edges[1:]):
+            reached, progress = [], []
+            for steps, hit, p in seeds:
+                sel = (steps > a) & (steps <= b)
+                if sel.any():
+                    reached.append(hit[sel].mean())
+                    progress.append(np.nanmean(p[sel]) if np.isfinite(p[sel]).any() else np.nan)
+            cell = f"{100 * np.mean(reached):.0f} % / {100 * np.nanmean(progress):.0f} %" if reached else "-"
+            cells.append(cell + (f" ({len(reached)})" if reached and len(reached) < len(seeds) else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str | Path, *, title: str = "",
                  references: dict[str, str | Path | Sequence[str | Path]] | None = None,
-                 compare: Sequence[tuple[str, str]] = ()) -> Path:
+                 compare: Sequence[tuple[str, str]] = (), goal_window: int | None = None) -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
     seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
     (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and
@@ -100,11 +166,13 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     implementation's evaluation curves) are drawn dashed on the same axes, up to the longest of
     this project's runs, and get rows of their own in the table. Each method's row has a 95 %
     bootstrap interval of its mean steps (:func:`bootstrap_ci`, over the seeds that reach 1.0), and
-    each ``(a, b)`` pair of labels in ``compare`` a rank test (:func:`rank_test`). Returns
-    ``report.md``'s path."""
+    each ``(a, b)`` pair of labels in ``compare`` a rank test (:func:`rank_test`); a table of the
+    curriculum goals per window of ``goal_window`` steps follows (:func:`goal_window_table`).
+    Returns ``report.md``'s path."""
+    runs = {label: find_runs(d) for label, d in groups.items()}
+    goal_lines = goal_window_table(runs, window=goal_window)  # before any file: a bad window writes none
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = {label: find_runs(d) for label, d in groups.items()}
     ours = [c["step"][-1] for paths in runs.values() for c in map(read_csv_columns, paths) if c]
     refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
     curves = {**runs, **refs}
@@ -144,6 +212,7 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     if refs:
         lines += ["", f"Dashed, and rows {', '.join(refs)}: curves given with `--reference` (each run's evaluation "
                   "file as it was shipped, its whole length in the table, drawn up to this report's longest run)."]
+    lines += goal_lines
     pictures = []
     for label, paths in runs.items():  # the curriculum goals of each method's first seed (paper Fig. 5)
         run = Path(paths[0]).parent if paths else None

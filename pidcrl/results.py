@@ -11,6 +11,7 @@ document shows, each one ``pidcrl report`` command written as data::
     title = "PointUMaze, 40k steps"
     out = "docs/results/umaze/comparison-ref"
     compare = [["PIDCRL, averaging", "OUTPACE"]]       # optional, rank tests
+    goal_window = 10000            # optional, the curriculum-goal table's window in steps (default: picked)
     [comparison.groups]                                # label -> run directories (a list, or one comma-separated string)
     "OUTPACE" = ["docs/results/umaze/runs/outpace-ref", "docs/results/umaze/runs/outpace-fast"]
     [comparison.references]                            # optional, label -> glob of reference CSVs
@@ -59,7 +60,7 @@ PAPER_TABLE_I: dict[tuple[str, str], tuple[int, int]] = {
 
 TABLE1_ID = "table1"
 _MARKER = re.compile(r"^<!-- (/?)results:([^ ]*) -->[ \t]*$", re.MULTILINE)
-_COMPARISON_KEYS = {"id", "title", "out", "groups", "references", "compare"}
+_COMPARISON_KEYS = {"id", "title", "out", "groups", "references", "compare", "goal_window"}
 _TABLE1_KEYS = {"maze", "comparison", "label", "paper"}
 
 
@@ -77,6 +78,7 @@ class Comparison:
     groups: dict[str, list[Path]]
     references: dict[str, str] = field(default_factory=dict)
     compare: list[tuple[str, str]] = field(default_factory=list)
+    goal_window: int | None = None
 
 
 @dataclass(frozen=True)
@@ -156,8 +158,13 @@ def load_manifest(path: str | Path) -> Manifest:
             if len(pair) != 2 or any(x not in labels for x in pair):
                 raise ResultsError(f"{where}: comparison {cid!r}: compare {list(pair)} must be two of its labels "
                                    f"({', '.join(labels)}); fix the pair")
+        goal_window = entry.get("goal_window")
+        if goal_window is not None and (not isinstance(goal_window, int) or isinstance(goal_window, bool)
+                                        or goal_window <= 0):
+            raise ResultsError(f"{where}: comparison {cid!r}: goal_window must be a positive whole number of steps, "
+                               f"not {goal_window!r}; fix it or remove it (then the report picks the width)")
         comparisons[cid] = Comparison(id=cid, title=entry.get("title", ""), out=root / entry["out"], groups=groups,
-                                      references=references, compare=compare)
+                                      references=references, compare=compare, goal_window=goal_window)
     rows = []
     for n, row in enumerate(data.get(TABLE1_ID, []), 1):
         unknown = set(row) - _TABLE1_KEYS
@@ -290,7 +297,8 @@ def write_results(manifest: str | Path | Manifest, *, markdown: str | Path | Non
     written, blocks = [], {}
     for c in m.comparisons.values():
         report = write_report({label: list(map(str, dirs)) for label, dirs in c.groups.items()}, c.out,
-                              title=c.title, references=c.references, compare=c.compare)
+                              title=c.title, references=c.references, compare=c.compare,
+                              goal_window=c.goal_window)
         blocks[c.id] = report_tables(report)
         written.append(report)
     if m.table1:

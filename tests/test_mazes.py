@@ -130,3 +130,23 @@ def test_nearest_free_is_the_closest_point_of_free_space(name):
     d_got = np.linalg.norm(got - points, axis=-1)
     d_grid = np.linalg.norm(points[:, None] - grid, axis=-1).min(-1)
     assert (d_got <= d_grid + 1e-9).all() and (d_got >= d_grid - step).all()
+
+
+def test_cell_distances_and_path_progress_follow_the_corridor():
+    u = MAZES["PointUMaze"]
+    # the U from its goal (0, 8) at the top left, round the inner wall, to the start (0, 0) at the bottom left
+    np.testing.assert_array_equal(u.cell_distances(u.goal), [[-1, -1, -1, -1, -1],
+                                                             [-1, 0, 1, 2, -1],
+                                                             [-1, -1, -1, 3, -1],
+                                                             [-1, 6, 5, 4, -1],
+                                                             [-1, -1, -1, -1, -1]])
+    assert (u.cell_distances([2.0, 4.0]) == -1).all()  # from a wall nothing is reached
+    path = u.cell_path()  # down the distances from the start: adjacent cells from the start's to the goal's
+    np.testing.assert_allclose(path[[0, -1]], [u.start, u.goal])
+    np.testing.assert_allclose(np.abs(np.diff(path, axis=0)).sum(-1), u.cell_size)
+    np.testing.assert_allclose(u.path_progress(path), np.arange(7) / 6)  # 0 at the start, 1 at the goal
+    progress = u.path_progress(np.array([[8.0, 4.0], [2.0, 4.0], [30.0, 0.0]]))  # the U's bend, its wall, off the map
+    assert progress[0] == 0.5 and np.isnan(progress[1:]).all()
+    for name in ("PointNMaze", "PointSpiralMaze"):  # every free cell is on the way in these corridors
+        spec = MAZES[name]
+        np.testing.assert_allclose(spec.path_progress(spec.cell_path()), np.linspace(0, 1, len(spec.cell_path())))

@@ -94,3 +94,32 @@ def test_report_compares_two_methods(tmp_path):
                  "--out", str(tmp_path / "rep")]) == 0
     assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 |" in (tmp_path / "rep" / "report.md").read_text()
     assert main(["report", f"fast={tmp_path / 'fast'}", "--compare", "fast", "nope", "--out", str(tmp_path / "r2")]) == 2
+
+
+def _curriculum_run(path, rows, maze="PointUMaze"):
+    _eval_csv(path / "eval.csv", [0, 1])
+    with open(path / "curriculum.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CURRICULUM_COLUMNS)
+        w.writerows(rows)
+    (path / "config.json").write_text(f'{{"maze": "{maze}", "curriculum": "pidcrl"}}')
+
+
+def test_report_tabulates_the_curriculum_goals_per_window(tmp_path):
+    # seed 0: goals at the start, not reached, for the first 1,000 steps, then at the final goal,
+    # reached; seed 1 stops at 1,000 steps with goals at the U's bend (half way), reached
+    _curriculum_run(tmp_path / "m" / "seed0", [[s, 0, 0.0, 0.0, 0] for s in range(100, 1100, 100)]
+                    + [[s, 0, 0.0, 8.0, 1] for s in range(1100, 2100, 100)])
+    _curriculum_run(tmp_path / "m" / "seed1", [[s, 0, 8.0, 4.0, 1] for s in range(100, 1100, 100)])
+    _eval_csv(tmp_path / "no-goals" / "seed0" / "eval.csv", [0, 1])  # no curriculum.csv: no row
+    assert main(["report", f"A={tmp_path / 'm'}", f"B={tmp_path / 'no-goals'}", "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text().splitlines()
+    caption = next(line for line in md if line.startswith("Curriculum goals per"))
+    assert caption.startswith("Curriculum goals per 1,000-step window")  # the narrowest width with <= 8 windows
+    assert "| method | 0-1k | 1k-2k |" in md
+    assert "| A | 50 % / 25 % | 100 % / 100 % (1) |" in md  # reached / progress, each the mean over the seeds
+    assert not any(line.startswith("| B |") for line in md[md.index(caption):])
+    assert main(["report", f"A={tmp_path / 'm'}", "--goal-window", "2000", "--out", str(tmp_path / "rep2")]) == 0
+    assert "| A | 75 % / 50 % |" in (tmp_path / "rep2" / "report.md").read_text().splitlines()
+    assert main(["report", f"A={tmp_path / 'm'}", "--goal-window", "0", "--out", str(tmp_path / "rep3")]) == 2
+    assert not (tmp_path / "rep3").exists()  # nothing written

@@ -143,3 +143,18 @@ def test_the_repository_manifest_covers_the_results_document():
     assert "\n".join(_block(text, "table1")).strip() == table1(manifest)
     assert "| PointNMaze | PIDCRL averaging (reference implementation) | nmaze-reference-mask | 87,625 +- 21,702 (8 / 8)" \
         in table1(manifest)
+
+
+def test_a_comparison_sets_its_goal_window(tmp_path):
+    manifest, doc = _fixture(tmp_path)
+    text = manifest.read_text().replace('compare = [["A", "B"]]', 'compare = [["A", "B"]]\ngoal_window = 2000')
+    manifest.write_text(text)
+    assert load_manifest(manifest).comparisons["cmp"].goal_window == 2000
+    assert main(["results", str(manifest)]) == 0
+    block = _block(doc.read_text(), "cmp")
+    assert any(line.startswith("Curriculum goals per 2,000-step window") for line in block)
+    assert "| method | 0-2k | 2k-4k |" in block
+    for bad in ("0", "1.5", '"20k"'):
+        manifest.write_text(text.replace("goal_window = 2000", f"goal_window = {bad}"))
+        with pytest.raises(ResultsError, match="goal_window must be a positive whole number of steps"):
+            load_manifest(manifest)
