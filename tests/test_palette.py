@@ -509,10 +509,11 @@ def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_pat
     episodes = load_trajectories(line_dataset(tmp_path / "d", n=4))  # runs along the bottom corridor
     palette = Palette(U, tiny_config(resolution=32, mask="path", **{"mask.random_fraction": 0.0}))
     real = palette.propose
+    candidates = torch.tensor([[1.0, 0.0], [0.0, 8.0]])  # one on the path, one in the unvisited top cell
 
-    def fixed(heat, *, k, generator, sampling=None):  # one candidate on the path, one in the unvisited top cell
+    def fixed(heat, *, k, generator, sampling=None):
         out = real(heat, k=k, generator=generator, sampling=sampling)
-        out["goals"] = torch.tensor([[[1.0, 0.0], [0.0, 8.0]]]).expand(heat.shape[0], k, 2)
+        out["goals"] = candidates[None].expand(heat.shape[0], k, 2)
         out["valid"] = torch.ones(heat.shape[0], k, dtype=torch.bool)
         return out
 
@@ -523,6 +524,16 @@ def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_pat
     far = episodes.clone()
     far["next_goal"] = torch.tensor([0.0, 8.0]).expand(4, 2).clone()
     assert evaluate_palette(palette, far, k=2)[0]["goal_in_mask"] == 0.0
+    # how far along the U (0 in the start's cell, 1/6 a cell on to 1 in the goal's): the next goal is
+    # the run's end, its frontier; the candidates lie in the start's cell and the goal's
+    assert metrics["progress_next_goal"] == metrics["progress_frontier"] > 0
+    assert metrics["progress_candidates"] == 0.5 and metrics["progress_best_candidate"] == 1.0
+    candidates = torch.tensor([[8.0, 0.0], [8.0, 8.0]])  # before and after the U's bend: their mean is on it
+    metrics, _ = evaluate_palette(palette, episodes, k=2)
+    assert metrics["progress_candidates"] == pytest.approx(0.5) and metrics["progress_best_candidate"] == pytest.approx(4 / 6)
+    assert metrics["progress_average"] == pytest.approx(0.5)
+    candidates = torch.tensor([[0.0, 0.0], [0.0, 9.0]])  # their mean (0, 4.5) lies in the wall: moved to the goal's corridor
+    assert evaluate_palette(palette, episodes, k=2)[0]["progress_average"] == 1.0
 
 
 def test_shipped_checkpoints_load_with_their_masks_and_propose_goals():
@@ -588,7 +599,9 @@ def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     statuses = {f"status_{s.name.lower()}" for s in MarkerStatus}
     assert set(metrics) == {"episodes", "k", "valid_fraction", "episodes_with_valid", "distance_mean", "distance_min",
-                            "diversity", "goal_in_mask", "valid_off_path", "valid_new_cell", "latency_ms",
+                            "diversity", "goal_in_mask", "valid_off_path", "valid_new_cell", "progress_next_goal",
+                            "progress_frontier", "progress_candidates", "progress_best_candidate", "progress_average",
+                            "latency_ms",
                             "sampler", "steps"} | statuses
     assert (metrics["episodes"], metrics["k"], metrics["sampler"], metrics["steps"]) == (2.0, 2.0, "ddim", 4)
     assert sum(metrics[s] for s in statuses) == pytest.approx(1.0)

@@ -12,6 +12,12 @@ times and the candidate goals are compared with the teacher's goal of episode ``
 * ``valid_off_path``: share of the valid candidates whose pixel is not on the episode's path
   (the undilated heatmap's non-white pixels: where the agent has not been);
 * ``valid_new_cell``: share of the valid candidates in a maze cell the episode never entered;
+* ``progress_*``: how far along the maze from the start to the final goal
+  (:meth:`~pidcrl.mazes.MazeSpec.path_progress`, 0 in the start's cell, 1 in the goal's), mean over
+  episodes, of the teacher's next goal (``progress_next_goal``), of the farthest point the
+  episode reached (``progress_frontier``), of the valid candidates (``progress_candidates``), of
+  the farthest valid candidate (``progress_best_candidate``) and of their mean, moved to the
+  nearest free point where it falls in a wall (``progress_average``: the averaging selector's goal);
 * ``latency_ms``: wall time of one call (``k`` candidates of one heatmap), median over calls;
 * ``status_*``: fraction of candidates per :class:`~pidcrl.image.MarkerStatus`.
 """
@@ -88,6 +94,14 @@ def evaluate_palette(
     pair = (goals[:, :, None] - goals[:, None]).norm(dim=-1)  # [N, k, k]
     both = valid[:, :, None] & valid[:, None] & ~torch.eye(k, dtype=torch.bool)
     div = torch.where(both, pair, 0.0).sum((1, 2)) / both.sum((1, 2)).clamp_min(1)
+    # how far along the maze: the teacher's next goal, the episode's frontier, the candidates, their mean
+    prog_target = spec.path_progress(target.numpy())
+    prog_frontier = np.nanmax(spec.path_progress(episodes["positions"].numpy()), axis=1)
+    prog = np.where(valid.numpy(), spec.path_progress(goals.nan_to_num(0.0).numpy()), np.nan)  # [N, k]
+    w = valid.to(goals.dtype)[..., None]
+    mean = ((goals.nan_to_num(0.0) * w).sum(1) / w.sum(1).clamp_min(1)).double().numpy()[has.numpy()]
+    mean = np.where(spec.is_free(mean)[:, None], mean, spec.nearest_free(mean, margin=spec.agent_radius))
+    h = has.numpy()
     metrics = {
         "episodes": float(episodes.shape[0]),
         "k": float(k),
@@ -99,6 +113,11 @@ def evaluate_palette(
         "goal_in_mask": torch.stack(in_mask).float().mean().item(),
         "valid_off_path": (~on_path & valid).sum().item() / max(1, int(valid.sum())),
         "valid_new_cell": (new_cell & valid).sum().item() / max(1, int(valid.sum())),
+        "progress_next_goal": float(np.nanmean(prog_target)),
+        "progress_frontier": float(np.nanmean(prog_frontier)),
+        "progress_candidates": float(np.nanmean(prog)) if h.any() else float("nan"),
+        "progress_best_candidate": float(np.nanmean(np.nanmax(prog[h], axis=1))) if h.any() else float("nan"),
+        "progress_average": float(np.nanmean(spec.path_progress(mean))) if h.any() else float("nan"),
         "latency_ms": 1000 * statistics.median(times),
     }
     for s in MarkerStatus:
