@@ -45,6 +45,9 @@ def _cell_center(shape, cell_size, offset, row, col) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+_NEIGHBOURS = ((0, 1), (0, -1), (1, 0), (-1, 0))  # 4-connected cell steps (row, col)
+
+
 @dataclass(frozen=True)
 class MazeSpec:
     """A point maze, described as data.
@@ -228,7 +231,7 @@ class MazeSpec:
         queue = deque([origin])
         while queue:
             cur = queue.popleft()
-            for di, dj in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            for di, dj in _NEIGHBOURS:
                 nxt = (cur[0] + di, cur[1] + dj)
                 if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and not self._walls[nxt] and dist[nxt] < 0:
                     dist[nxt] = dist[cur] + 1
@@ -245,7 +248,7 @@ class MazeSpec:
         rows, cols = self.shape
         path = [cur]
         while to_goal[cur] > 0:
-            cur = next(n for n in ((cur[0], cur[1] + 1), (cur[0], cur[1] - 1), (cur[0] + 1, cur[1]), (cur[0] - 1, cur[1]))
+            cur = next(n for n in ((cur[0] + di, cur[1] + dj) for di, dj in _NEIGHBOURS)
                        if 0 <= n[0] < rows and 0 <= n[1] < cols and to_goal[n] == to_goal[cur] - 1)
             path.append(cur)
         path = np.array(path)
