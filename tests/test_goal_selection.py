@@ -10,6 +10,7 @@ from pidcrl.transforms.goal_selection import (
     AIMSelection,
     AverageSelection,
     GoalSelection,
+    MazeProgressSelection,
     QSelection,
     ScoreSelection,
     make_selector,
@@ -75,10 +76,13 @@ def test_average_is_the_mean_of_valid_candidates():
     assert not td["selection_fallback"].any()
 
 
-@pytest.mark.parametrize("cls", [AverageSelection, AIMSelection, QSelection, AIMQSelection])
+@pytest.mark.parametrize("cls", [AverageSelection, AIMSelection, QSelection, AIMQSelection, MazeProgressSelection])
 def test_invalid_candidates_are_never_chosen_and_fallback_engages(cls):
     nets = AgentNetworks(sac_loss=FakeSAC(), aim_loss=FakeAIM())
-    sel = cls.from_networks(nets, seed=0) if hasattr(cls, "from_networks") else cls(seed=0)
+    if cls is MazeProgressSelection:
+        sel = cls(spec="PointUMaze", seed=0)
+    else:
+        sel = cls.from_networks(nets, seed=0) if hasattr(cls, "from_networks") else cls(seed=0)
     goals = [[[1.0, 0.0], [3.0, 0.0], [8.0, 0.0], [float("nan")] * 2]] * 2 + [[[1.0, 1.0]] * 4]
     valid = [[False, True, False, True], [False, False, True, False], [False] * 4]
     for _ in range(30):
@@ -132,6 +136,21 @@ def test_aim_q_weights():
     torch.testing.assert_close(out["selection_probs"][0], torch.softmax((0.5 * (x + 2) - 2.0 * x) / 2.0, 0))
 
 
+def test_maze_progress_prefers_the_candidate_farthest_along_the_maze():
+    # on the U: the start's cell, the bend (3 cell steps on), the top right (4), a point in the inner wall
+    goals = [[[0.0, 0.0], [8.0, 4.0], [8.0, 8.0], [2.0, 4.0]]]
+    sel = MazeProgressSelection(spec="PointUMaze", seed=0)
+    probs = sel(candidates(goals, [[True] * 4]))["selection_probs"][0]
+    torch.testing.assert_close(probs, torch.tensor([1.0, 20.085537, 54.59815, 0.0]) / 75.68369)  # softmax(0, 3, 4)
+    argmax = MazeProgressSelection(spec="PointUMaze", temperature=0.0)(candidates(goals, [[True] * 4]))
+    torch.testing.assert_close(argmax["curriculum_goal"], torch.tensor([[8.0, 8.0]]))
+    # Euclidean distance would rank the bend (8.9 from the start) above the final goal's corridor (8.0)
+    near_goal = [[[8.0, 4.0], [1.0, 8.0]]]
+    assert MazeProgressSelection(spec="PointUMaze", temperature=0.0)(
+        candidates(near_goal, [[True, True]]))["curriculum_goal"][0].tolist() == [1.0, 8.0]
+    assert isinstance(make_selector("progress", spec="PointUMaze", temperature=0.0), MazeProgressSelection)
+
+
 def test_a_new_selector_is_one_class():
     class Nearest(ScoreSelection):
         def scores(self, tensordict, goals):
@@ -169,7 +188,7 @@ def test_selectors_are_exported_from_pidcrl_transforms():
     from pidcrl.transforms import goal_selection
 
     for name in ("GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-                 "SELECTORS", "register_selector", "make_selector"):
+                 "MazeProgressSelection", "SELECTORS", "register_selector", "make_selector"):
         assert getattr(transforms, name) is getattr(goal_selection, name) and name in transforms.__all__
 
 

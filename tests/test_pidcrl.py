@@ -41,6 +41,20 @@ def test_inpainting_on_env_with_check_env_specs(checkpoint, num_envs):
     assert td["next", "curriculum_goal"].shape == (num_envs, 3, 2)
 
 
+def test_score_selector_on_env_with_check_env_specs(checkpoint):
+    """A score-based selector (here the maze-progress oracle, which needs no agent) writes its
+    probabilities as a spec'd key of the env."""
+    from pidcrl.transforms.goal_selection import MazeProgressSelection
+
+    inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
+    env = make_env(U, num_envs=2, seed=0).append_transform(
+        Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, MazeProgressSelection(spec=U, seed=0)))
+    check_env_specs(env)
+    td = env.rollout(3)
+    probs = td["next", "selection_probs"]
+    assert probs.shape == (2, 3, 3) and torch.all(probs[~td["next", "candidate_valid"]] == 0)
+
+
 def test_inpainting_in_serial_env(checkpoint):
     env = SerialEnv(2, lambda: make_env("PointUMaze").append_transform(chain(checkpoint, k=2)))
     check_env_specs(env)

@@ -39,7 +39,8 @@ class PIDCRLConfig:
     Attributes:
         checkpoint: Palette checkpoint (``palette.pt``); empty: the one shipped for the maze.
         k: candidates per episode.
-        selector: ``"average"``, ``"aim"``, ``"q"``, ``"aim_q"`` (or a registered one).
+        selector: ``"average"``, ``"aim"``, ``"q"``, ``"aim_q"``, ``"progress"`` (an oracle, not the
+            paper's: the candidate farthest along the maze's path to the final goal) or a registered one.
         every: run the inpainting after every ``every``-th batch of episodes.
         temperature: softmax temperature of the score-based selectors.
         q_weight: weight of Q in ``aim_q``.

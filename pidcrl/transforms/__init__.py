@@ -7,6 +7,7 @@ from pidcrl.transforms.goal_selection import (
     AIMSelection,
     AverageSelection,
     GoalSelection,
+    MazeProgressSelection,
     QSelection,
     ScoreSelection,
     make_selector,
@@ -16,5 +17,6 @@ from pidcrl.transforms.heatmap import MarkerRecovery, PathMask, TrajectoryHeatma
 from pidcrl.transforms.palette import PaletteInpainting
 
 __all__ = ["CurriculumGoal", "TrajectoryHeatmap", "PathMask", "MarkerRecovery", "PaletteInpainting", "GoalSelection",
-           "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection", "SELECTORS",
+           "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
+           "MazeProgressSelection", "SELECTORS",
            "register_selector", "make_selector"]

@@ -18,6 +18,12 @@ Selectors (shared reference section 5):
   agent already values (reachable from where it went) are preferred.
 * :class:`AIMQSelection` - ``softmax((w_q Q(g) - w_aim f(s0, g)) / temperature)``, reference
   weights ``w_q = 10``, ``w_aim = 1``.
+* :class:`MazeProgressSelection` - not the paper's: ``softmax(c(g) / temperature)``, ``c(g)`` the
+  cell steps ``g`` lies along the maze's shortest path from the start towards the final goal
+  (:meth:`~pidcrl.mazes.MazeSpec.path_progress`). It reads the maze map and the final goal, which
+  the paper's selectors do not (as graph-based HGG variants read a map), so it is an oracle: it
+  shows what choosing the candidate farthest along the maze does, for a comparison with the
+  learned selectors.
 
 A new selector is one subclass of :class:`ScoreSelection` with a ``scores`` method (and a
 ``from_networks`` constructor if it needs the agent), registered with :func:`register_selector`.
@@ -43,6 +49,7 @@ from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.objectives import FastActor
 
 __all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
+           "MazeProgressSelection",
            "SELECTORS", "register_selector", "make_selector", "twin_q", "twin_q_over_trajectory", "deterministic_action",
            "policy_value"]
 
@@ -335,11 +342,35 @@ class AIMQSelection(ScoreSelection):
         return self.q_weight * q - self.aim_weight * f
 
 
+class MazeProgressSelection(ScoreSelection):
+    """``softmax(c(g) / temperature)``, ``c(g)`` the cell steps of the maze's shortest path from
+    the start towards the final goal that a candidate lies along (see the module docstring; an
+    oracle that reads the maze map). One cell step of progress weighs ``e`` at temperature 1;
+    temperature 0 takes the farthest candidate.
+
+    Args:
+        spec: the maze.
+        **kwargs: see :class:`ScoreSelection`.
+    """
+
+    def __init__(self, *, spec: MazeSpec | str, **kwargs):
+        super().__init__(**kwargs)
+        self.spec = get_maze(spec)
+        start_cell = tuple(int(v) for v in self.spec.cell_of(np.asarray(self.spec.start)))
+        self._whole = float(self.spec.cell_distances(self.spec.goal)[start_cell])
+
+    def scores(self, tensordict, goals):
+        progress = self.spec.path_progress(goals.detach().nan_to_num(0.0).cpu().double().numpy())  # NaN: a wall
+        steps = torch.as_tensor(np.nan_to_num(progress * self._whole, nan=-1e9), dtype=torch.float32)
+        return steps.to(goals.device)
+
+
 SELECTORS: dict[str, type[GoalSelection]] = {
     "average": AverageSelection,
     "aim": AIMSelection,
     "q": QSelection,
     "aim_q": AIMQSelection,
+    "progress": MazeProgressSelection,
 }
 
 
