@@ -254,13 +254,19 @@ class MazeSpec:
         path = np.array(path)
         return self.cell_center(path[:, 0], path[:, 1])
 
+    @property
+    def path_steps(self) -> int:
+        """Cell steps of a shortest 4-connected path from the start's cell to the goal's
+        (:meth:`cell_distances`); ``-1`` when the goal cannot be reached."""
+        return int(self.cell_distances(self.goal)[tuple(int(v) for v in self.cell_of(np.asarray(self.start)))])
+
     def path_progress(self, points: np.ndarray) -> np.ndarray:
         """How far along the maze from the start towards the final goal ``points`` ``[..., 2]``
         lie: ``1 - steps(cell, goal) / steps(start, goal)`` in cell steps of :meth:`cell_distances`,
         0 in the start's cell and 1 in the goal's (negative beyond the start, in a branch farther
         from the goal); NaN for a point in a wall or off the map."""
         to_goal = self.cell_distances(self.goal)
-        whole = to_goal[tuple(int(v) for v in self.cell_of(np.asarray(self.start)))]
+        whole = self.path_steps
         row, col = self.cell_of(points)
         rows, cols = self.shape
         inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)

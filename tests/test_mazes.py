@@ -144,9 +144,11 @@ def test_cell_distances_and_path_progress_follow_the_corridor():
     path = u.cell_path()  # down the distances from the start: adjacent cells from the start's to the goal's
     np.testing.assert_allclose(path[[0, -1]], [u.start, u.goal])
     np.testing.assert_allclose(np.abs(np.diff(path, axis=0)).sum(-1), u.cell_size)
+    assert u.path_steps == len(path) - 1 == 6
     np.testing.assert_allclose(u.path_progress(path), np.arange(7) / 6)  # 0 at the start, 1 at the goal
     progress = u.path_progress(np.array([[8.0, 4.0], [2.0, 4.0], [30.0, 0.0]]))  # the U's bend, its wall, off the map
     assert progress[0] == 0.5 and np.isnan(progress[1:]).all()
     for name in ("PointNMaze", "PointSpiralMaze"):  # every free cell is on the way in these corridors
         spec = MAZES[name]
         np.testing.assert_allclose(spec.path_progress(spec.cell_path()), np.linspace(0, 1, len(spec.cell_path())))
+        assert spec.path_steps == len(spec.cell_path()) - 1

@@ -356,8 +356,7 @@ class MazeProgressSelection(ScoreSelection):
     def __init__(self, *, spec: MazeSpec | str, **kwargs):
         super().__init__(**kwargs)
         self.spec = get_maze(spec)
-        start_cell = tuple(int(v) for v in self.spec.cell_of(np.asarray(self.spec.start)))
-        self._whole = float(self.spec.cell_distances(self.spec.goal)[start_cell])
+        self._whole = float(self.spec.path_steps)
 
     def scores(self, tensordict, goals):
         progress = self.spec.path_progress(goals.detach().nan_to_num(0.0).cpu().double().numpy())  # NaN: a wall
