@@ -44,6 +44,7 @@ __all__ = [
     "visit_counts",
     "counts_to_heatmap",
     "draw_heatmap",
+    "distance_to_drawing",
     "draw_goal",
     "trajectory_image",
     "non_white",
@@ -252,6 +253,23 @@ def to_uint8(images: Tensor) -> np.ndarray:
 def non_white(images: Tensor) -> Tensor:
     """``[..., H, W]`` bool: pixels of the drawing (min channel < :data:`NON_WHITE_THRESHOLD`)."""
     return images.amin(dim=-3) < NON_WHITE_THRESHOLD
+
+
+def distance_to_drawing(images: Tensor, points: Tensor, geometry: PixelGeometry) -> Tensor:
+    """Distance in pixels from world points ``[..., k, 2]`` to the nearest drawn pixel centre
+    (:func:`non_white`) of their image ``[..., 3, H, W]``: how far a point lies from where a
+    heatmap's trajectory went. ``inf`` for a blank image.
+    """
+    _check_image(images, geometry)
+    batch = images.shape[:-3]
+    drawn = non_white(images).reshape(-1, geometry.height * geometry.width)  # [B, HW]
+    rows = torch.arange(geometry.height, device=images.device, dtype=torch.float32) + 0.5
+    cols = torch.arange(geometry.width, device=images.device, dtype=torch.float32) + 0.5
+    centres = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), dim=-1).reshape(-1, 2)  # [HW, 2]
+    px = geometry.coord_to_pixel(points.to(torch.float32)).reshape(drawn.shape[0], -1, 2)  # [B, k, 2]
+    d = torch.cdist(px, centres.expand(drawn.shape[0], -1, -1))  # [B, k, HW]
+    d = torch.where(drawn[:, None], d, torch.inf).amin(-1)
+    return d.reshape(*batch, points.shape[-2])
 
 
 def _uniform(gen: torch.Generator, shape, lo: float, hi: float, device) -> Tensor:

@@ -4,6 +4,9 @@ from tensordict import TensorDict
 from torch import nn
 
 from pidcrl.curricula import AgentNetworks
+from pidcrl.geometry import PixelGeometry
+from pidcrl.image import distance_to_drawing, draw_heatmap
+from pidcrl.mazes import get_maze
 from pidcrl.transforms.goal_selection import (
     SELECTORS,
     AIMQSelection,
@@ -11,6 +14,7 @@ from pidcrl.transforms.goal_selection import (
     AverageSelection,
     GoalSelection,
     MazeProgressSelection,
+    NoveltySelection,
     QSelection,
     ScoreSelection,
     make_selector,
@@ -68,6 +72,12 @@ class FakeSAC:
 
 
 GOALS = [[[1.0, 0.0], [3.0, 0.0], [8.0, 0.0], [5.0, 0.0]]]
+GEOMETRY = PixelGeometry.from_maze(get_maze("PointUMaze"), resolution=32)
+
+
+def heatmap_at(points):
+    """Heatmaps ``[B, 3, H, W]`` of one-point trajectories (``points`` ``[B, 2]``) in :data:`GEOMETRY`."""
+    return draw_heatmap(torch.as_tensor(points, dtype=torch.float32)[:, None], GEOMETRY)
 
 
 def test_average_is_the_mean_of_valid_candidates():
@@ -76,17 +86,22 @@ def test_average_is_the_mean_of_valid_candidates():
     assert not td["selection_fallback"].any()
 
 
-@pytest.mark.parametrize("cls", [AverageSelection, AIMSelection, QSelection, AIMQSelection, MazeProgressSelection])
+@pytest.mark.parametrize("cls", [AverageSelection, AIMSelection, QSelection, AIMQSelection, MazeProgressSelection,
+                                 NoveltySelection])
 def test_invalid_candidates_are_never_chosen_and_fallback_engages(cls):
     nets = AgentNetworks(sac_loss=FakeSAC(), aim_loss=FakeAIM())
     if cls is MazeProgressSelection:
         sel = cls(spec="PointUMaze", seed=0)
+    elif cls is NoveltySelection:
+        sel = cls(geometry=GEOMETRY, seed=0, heatmap_key="heatmap")
     else:
         sel = cls.from_networks(nets, seed=0) if hasattr(cls, "from_networks") else cls(seed=0)
     goals = [[[1.0, 0.0], [3.0, 0.0], [8.0, 0.0], [float("nan")] * 2]] * 2 + [[[1.0, 1.0]] * 4]
     valid = [[False, True, False, True], [False, False, True, False], [False] * 4]
     for _ in range(30):
-        td = sel(candidates(goals, valid))
+        td = candidates(goals, valid)
+        td["heatmap"] = heatmap_at([[0.0, 0.0]] * 3)
+        td = sel(td)
         torch.testing.assert_close(td["curriculum_goal"][0], torch.tensor([3.0, 0.0]))  # the NaN one is invalid
         torch.testing.assert_close(td["curriculum_goal"][1], torch.tensor([8.0, 0.0]))
         torch.testing.assert_close(td["curriculum_goal"][2], torch.tensor([9.0, 9.0]))  # fallback
@@ -151,6 +166,25 @@ def test_maze_progress_prefers_the_candidate_farthest_along_the_maze():
     assert isinstance(make_selector("progress", spec="PointUMaze", temperature=0.0), MazeProgressSelection)
 
 
+def test_novelty_prefers_the_candidate_farthest_from_where_the_episode_went():
+    # the episode stayed at the U's start (0, 0): the start's corridor, the bend, the final goal, the start itself
+    goals = [[[4.0, 0.0], [8.0, 4.0], [0.0, 8.0], [0.0, 0.0]]]
+    td = candidates(goals, [[True] * 4])
+    td["heatmap"] = heatmap_at([[0.0, 0.0]])
+    d = distance_to_drawing(td["heatmap"], td["candidate_goals"], GEOMETRY)[0]
+    assert d[3] < 1.0 < d[0] < d[2] and d[0] < d[1]  # it reads distances, not the maze: the goal is nearest
+    probs = NoveltySelection(geometry=GEOMETRY, seed=0)(td.clone())["selection_probs"][0]
+    torch.testing.assert_close(probs, torch.softmax(d, 0))
+    argmax = NoveltySelection(geometry=GEOMETRY, temperature=0.0)(td.clone())
+    torch.testing.assert_close(argmax["curriculum_goal"], torch.tensor([[8.0, 4.0]]))
+    # a blank heatmap (nothing drawn): no preference
+    blank = td.clone()
+    blank["heatmap"] = torch.ones_like(blank["heatmap"])
+    torch.testing.assert_close(NoveltySelection(geometry=GEOMETRY)(blank)["selection_probs"][0], torch.full((4,), 0.25))
+    sel = make_selector("novelty", geometry=GEOMETRY, spec="PointUMaze", temperature=0.0)
+    assert isinstance(sel, NoveltySelection) and sel.temperature == 0.0
+
+
 def test_a_new_selector_is_one_class():
     class Nearest(ScoreSelection):
         def scores(self, tensordict, goals):
@@ -188,7 +222,7 @@ def test_selectors_are_exported_from_pidcrl_transforms():
     from pidcrl.transforms import goal_selection
 
     for name in ("GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-                 "MazeProgressSelection", "SELECTORS", "register_selector", "make_selector"):
+                 "MazeProgressSelection", "NoveltySelection", "SELECTORS", "register_selector", "make_selector"):
         assert getattr(transforms, name) is getattr(goal_selection, name) and name in transforms.__all__
 
 

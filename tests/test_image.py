@@ -11,6 +11,7 @@ from pidcrl.image import (
     MarkerStatus,
     brush_strokes,
     disc_kernel,
+    distance_to_drawing,
     draw_goal,
     draw_heatmap,
     make_masks,
@@ -108,6 +109,25 @@ def test_heatmap_ignores_points_outside_and_non_square_shape():
     assert non_white(img).sum() == 2 * non_white(draw_heatmap(pos[:1], g)).sum()
     with pytest.raises(ValueError, match=r"\[..., T, 2\]"):
         draw_heatmap(torch.zeros(5, 3), g)
+
+
+def test_distance_to_drawing_in_pixels_from_the_nearest_drawn_pixel():
+    img = torch.ones(2, 3, *GU.shape)
+    img[0, :, 5, 7] = 0.0  # one drawn pixel, centre (5.5, 7.5) in pixel coordinates
+    centre = GU.pixel_to_coord(torch.tensor([5.5, 7.5]))
+    three_right = GU.pixel_to_coord(torch.tensor([5.5, 10.5]))
+    four_down = GU.pixel_to_coord(torch.tensor([9.5, 7.5]))
+    points = torch.stack([centre, three_right, four_down])[None].expand(2, 3, 2)
+    d = distance_to_drawing(img, points, GU)
+    torch.testing.assert_close(d[0], torch.tensor([0.0, 3.0, 4.0]))
+    assert torch.isinf(d[1]).all()  # a blank image: nothing drawn
+    # a trajectory: zero on its pixels, growing away from it, batch dims kept
+    walk = random_walks(U, 1, 40)
+    heat = draw_heatmap(walk, GU)
+    on = distance_to_drawing(heat, walk[:, ::5], GU)
+    assert on.shape == (1, 8) and (on <= 0.5 ** 0.5 + 1e-6).all()
+    with pytest.raises(ValueError, match="shape"):
+        distance_to_drawing(torch.ones(1, 3, 8, 8), walk[:, :2], GU)
 
 
 def test_draw_goal_square_is_black_and_sized():

@@ -528,6 +528,7 @@ def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_pat
     # the run's end, its frontier; the candidates lie in the start's cell and the goal's
     assert metrics["progress_next_goal"] == metrics["progress_frontier"] > 0
     assert metrics["progress_candidates"] == 0.5 and metrics["progress_best_candidate"] == 1.0
+    assert metrics["progress_novelty"] == 1.0  # the candidate off the path is the one the novelty selector takes
     candidates = torch.tensor([[8.0, 0.0], [8.0, 8.0]])  # before and after the U's bend: their mean is on it
     metrics, _ = evaluate_palette(palette, episodes, k=2)
     assert metrics["progress_candidates"] == pytest.approx(0.5) and metrics["progress_best_candidate"] == pytest.approx(4 / 6)
@@ -601,7 +602,7 @@ def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
     assert set(metrics) == {"episodes", "k", "valid_fraction", "episodes_with_valid", "distance_mean", "distance_min",
                             "diversity", "goal_in_mask", "valid_off_path", "valid_new_cell", "progress_next_goal",
                             "progress_frontier", "progress_candidates", "progress_best_candidate", "progress_average",
-                            "latency_ms",
+                            "progress_novelty", "latency_ms",
                             "sampler", "steps"} | statuses
     assert (metrics["episodes"], metrics["k"], metrics["sampler"], metrics["steps"]) == (2.0, 2.0, "ddim", 4)
     assert sum(metrics[s] for s in statuses) == pytest.approx(1.0)

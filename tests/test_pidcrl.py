@@ -41,14 +41,17 @@ def test_inpainting_on_env_with_check_env_specs(checkpoint, num_envs):
     assert td["next", "curriculum_goal"].shape == (num_envs, 3, 2)
 
 
-def test_score_selector_on_env_with_check_env_specs(checkpoint):
-    """A score-based selector (here the maze-progress oracle, which needs no agent) writes its
-    probabilities as a spec'd key of the env."""
-    from pidcrl.transforms.goal_selection import MazeProgressSelection
+@pytest.mark.parametrize("selector", ["progress", "novelty"])
+def test_score_selector_on_env_with_check_env_specs(checkpoint, selector):
+    """A score-based selector that needs no agent (the maze-progress oracle, the heatmap's novelty)
+    writes its probabilities as a spec'd key of the env."""
+    from pidcrl.transforms.goal_selection import MazeProgressSelection, NoveltySelection
 
     inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
+    sel = (MazeProgressSelection(spec=U, seed=0) if selector == "progress"
+           else NoveltySelection(geometry=inpaint.geometry, seed=0))
     env = make_env(U, num_envs=2, seed=0).append_transform(
-        Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, MazeProgressSelection(spec=U, seed=0)))
+        Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, sel))
     check_env_specs(env)
     td = env.rollout(3)
     probs = td["next", "selection_probs"]
@@ -109,7 +112,7 @@ def agent_networks():
     return env, agent, AgentNetworks(sac_loss=agent.loss, aim_loss=aim_loss)
 
 
-@pytest.mark.parametrize("selector", ["average", "aim", "q", "aim_q"])
+@pytest.mark.parametrize("selector", ["average", "aim", "q", "aim_q", "progress", "novelty"])
 def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
     env, agent, nets = agent_networks()
     cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=4, selector=selector), seed=0)

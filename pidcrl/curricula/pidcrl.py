@@ -40,7 +40,8 @@ class PIDCRLConfig:
         checkpoint: Palette checkpoint (``palette.pt``); empty: the one shipped for the maze.
         k: candidates per episode.
         selector: ``"average"``, ``"aim"``, ``"q"``, ``"aim_q"``, ``"progress"`` (an oracle, not the
-            paper's: the candidate farthest along the maze's path to the final goal) or a registered one.
+            paper's: the candidate farthest along the maze's path to the final goal), ``"novelty"``
+            (not the paper's: the candidate farthest from the episode's heatmap) or a registered one.
         every: run the inpainting after every ``every``-th batch of episodes.
         temperature: softmax temperature of the score-based selectors.
         q_weight: weight of Q in ``aim_q``.
@@ -152,6 +153,7 @@ class PIDCRL(Curriculum):
         cfg = self.config
         self.selector = make_selector(cfg.selector, networks, temperature=cfg.temperature, q_weight=cfg.q_weight,
                                       aim_weight=cfg.aim_weight, spec=self.spec, project_to_free=cfg.project_to_free,
+                                      geometry=self.heatmap.geometry,
                                       seed=int(torch.randint(2**31, (1,), generator=self.generator)))
         if self._selector_state is not None:
             self.selector.generator.set_state(self._selector_state[0])

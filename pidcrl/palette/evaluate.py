@@ -17,7 +17,9 @@ times and the candidate goals are compared with the teacher's goal of episode ``
   episodes, of the teacher's next goal (``progress_next_goal``), of the farthest point the
   episode reached (``progress_frontier``), of the valid candidates (``progress_candidates``), of
   the farthest valid candidate (``progress_best_candidate``) and of their mean, moved to the
-  nearest free point where it falls in a wall (``progress_average``: the averaging selector's goal);
+  nearest free point where it falls in a wall (``progress_average``: the averaging selector's goal),
+  and of the valid candidate farthest from the episode's heatmap (``progress_novelty``: the
+  novelty selector's goal at temperature 0);
 * ``latency_ms``: wall time of one call (``k`` candidates of one heatmap), median over calls;
 * ``status_*``: fraction of candidates per :class:`~pidcrl.image.MarkerStatus`.
 """
@@ -33,7 +35,7 @@ import torch
 from tensordict import TensorDict
 
 from pidcrl.dataset import load_trajectories
-from pidcrl.image import MarkerStatus, non_white, to_uint8
+from pidcrl.image import MarkerStatus, distance_to_drawing, non_white, to_uint8
 from pidcrl.palette.model import Palette, SamplerConfig, load_palette
 from pidcrl.palette.train import select_episodes, split_episodes
 
@@ -102,6 +104,8 @@ def evaluate_palette(
     mean = ((goals.nan_to_num(0.0) * w).sum(1) / w.sum(1).clamp_min(1)).double().numpy()[has.numpy()]
     mean = np.where(spec.is_free(mean)[:, None], mean, spec.nearest_free(mean, margin=spec.agent_radius))
     h = has.numpy()
+    novel = torch.where(valid, distance_to_drawing(heat, goals.nan_to_num(0.0), palette.geometry), -1.0).argmax(1)
+    prog_novel = prog[np.arange(len(goals)), novel.numpy()]
     metrics = {
         "episodes": float(episodes.shape[0]),
         "k": float(k),
@@ -118,6 +122,7 @@ def evaluate_palette(
         "progress_candidates": float(np.nanmean(prog)) if h.any() else float("nan"),
         "progress_best_candidate": float(np.nanmean(np.nanmax(prog[h], axis=1))) if h.any() else float("nan"),
         "progress_average": float(np.nanmean(spec.path_progress(mean))) if h.any() else float("nan"),
+        "progress_novelty": float(np.nanmean(prog_novel[h])) if h.any() else float("nan"),
         "latency_ms": 1000 * statistics.median(times),
     }
     for s in MarkerStatus:

@@ -8,6 +8,7 @@ from pidcrl.transforms.goal_selection import (
     AverageSelection,
     GoalSelection,
     MazeProgressSelection,
+    NoveltySelection,
     QSelection,
     ScoreSelection,
     make_selector,
@@ -18,5 +19,5 @@ from pidcrl.transforms.palette import PaletteInpainting
 
 __all__ = ["CurriculumGoal", "TrajectoryHeatmap", "PathMask", "MarkerRecovery", "PaletteInpainting", "GoalSelection",
            "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-           "MazeProgressSelection", "SELECTORS",
+           "MazeProgressSelection", "NoveltySelection", "SELECTORS",
            "register_selector", "make_selector"]

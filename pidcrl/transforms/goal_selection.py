@@ -25,6 +25,10 @@ Selectors (shared reference section 5):
   shows what choosing the candidate farthest along the maze does, for a comparison with the
   learned selectors.
 
+* :class:`NoveltySelection` - not the paper's: ``softmax(d(g) / temperature)``, ``d(g)`` the
+  distance in pixels from ``g`` to the nearest pixel of the episode's heatmap: goals beyond where
+  the agent went are preferred. It reads only the heatmap (no map, no final goal, no network).
+
 A new selector is one subclass of :class:`ScoreSelection` with a ``scores`` method (and a
 ``from_networks`` constructor if it needs the agent), registered with :func:`register_selector`.
 """
@@ -45,11 +49,13 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from pidcrl.geometry import PixelGeometry
+from pidcrl.image import distance_to_drawing
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.objectives import FastActor
 
 __all__ = ["GoalSelection", "ScoreSelection", "AverageSelection", "AIMSelection", "QSelection", "AIMQSelection",
-           "MazeProgressSelection",
+           "MazeProgressSelection", "NoveltySelection",
            "SELECTORS", "register_selector", "make_selector", "twin_q", "twin_q_over_trajectory", "deterministic_action",
            "policy_value"]
 
@@ -364,12 +370,38 @@ class MazeProgressSelection(ScoreSelection):
         return steps.to(goals.device)
 
 
+class NoveltySelection(ScoreSelection):
+    """``softmax(d(g) / temperature)``, ``d(g)`` the distance in pixels from candidate ``g`` to the
+    nearest pixel the episode's heatmap drew (:func:`pidcrl.image.distance_to_drawing`): candidates
+    beyond where the agent went are preferred. Not the paper's; it reads only the heatmap that
+    Palette reads (no map, no final goal, no network), so it works wherever the inpainting does. On
+    mazes whose start is at a dead end, as here, every free place the agent has not been is ahead
+    of it. Temperature 0 takes the farthest candidate.
+
+    Args:
+        geometry: the heatmap's pixel geometry (the Palette model's).
+        heatmap_key: the heatmap ``[..., 3, H, W]`` the candidates were inpainted from.
+        **kwargs: see :class:`ScoreSelection`.
+    """
+
+    def __init__(self, *, geometry: PixelGeometry, heatmap_key: NestedKey = "heatmap", **kwargs):
+        super().__init__(**kwargs)
+        self.geometry = geometry
+        self.heatmap_key = heatmap_key
+
+    def scores(self, tensordict, goals):
+        heat = tensordict.get(self.heatmap_key).reshape(goals.shape[0], 3, *self.geometry.shape)
+        d = distance_to_drawing(heat, goals, self.geometry)
+        return torch.where(torch.isfinite(d), d, 0.0)  # a blank heatmap: no preference
+
+
 SELECTORS: dict[str, type[GoalSelection]] = {
     "average": AverageSelection,
     "aim": AIMSelection,
     "q": QSelection,
     "aim_q": AIMQSelection,
     "progress": MazeProgressSelection,
+    "novelty": NoveltySelection,
 }
 
 
