@@ -258,7 +258,11 @@ class MazeSpec:
     def path_steps(self) -> int:
         """Cell steps of a shortest 4-connected path from the start's cell to the goal's
         (:meth:`cell_distances`); ``-1`` when the goal cannot be reached."""
-        return int(self.cell_distances(self.goal)[tuple(int(v) for v in self.cell_of(np.asarray(self.start)))])
+        return self._steps_from_start(self.cell_distances(self.goal))
+
+    def _steps_from_start(self, distances: np.ndarray) -> int:
+        """The start cell's entry of a :meth:`cell_distances` array."""
+        return int(distances[tuple(int(v) for v in self.cell_of(np.asarray(self.start)))])
 
     def path_progress(self, points: np.ndarray) -> np.ndarray:
         """How far along the maze from the start towards the final goal ``points`` ``[..., 2]``
@@ -266,7 +270,7 @@ class MazeSpec:
         0 in the start's cell and 1 in the goal's (negative beyond the start, in a branch farther
         from the goal); NaN for a point in a wall or off the map."""
         to_goal = self.cell_distances(self.goal)
-        whole = self.path_steps
+        whole = self._steps_from_start(to_goal)  # the same BFS, not a second one
         row, col = self.cell_of(points)
         rows, cols = self.shape
         inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
