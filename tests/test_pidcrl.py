@@ -192,20 +192,40 @@ def test_pidcrl_stats_survive_a_checkpoint(checkpoint):
 
 
 def test_pidcrl_channels_last_proposes_the_same_candidates():
-    """``pidcrl.channels_last`` changes the UNet's memory layout, not its goals (the shipped model)."""
+    """``pidcrl.channels_last`` changes the UNet's memory layout, not its goals (the shipped model).
+
+    One UNet call agrees to float rounding. A whole proposal agrees only approximately: the
+    convolution kernels of the two layouts round differently (by how much depends on the CPU's
+    vector unit), and the sampler's denoising steps carry those differences into the inpainted
+    marker. On an AMD EPYC with AVX-512 markers moved by up to 0.04 world units (about a tenth of
+    a pixel) and a candidate near the validity test's edge could be valid in one layout only; on
+    CPUs with AVX2 only or with AMX they had agreed to 1e-4. So the test asks for the same pixel
+    (half a pixel's tolerance) and the same validity for most candidates.
+    """
+    torch.manual_seed(0)  # the networks' initialisation, hence the episodes: fixed, so the test is too
     env, agent, nets = agent_networks()
     episodes = env.rollout(30, agent.actor)
-    out = {}
+    out, eps = {}, {}
     for layout in (False, True):
         cur = PIDCRL(U, PIDCRLConfig(k=4, selector="average", channels_last=layout), seed=0)
-        weight = next(p for p in cur.inpainting.palette.network.parameters() if p.dim() == 4)
+        network = cur.inpainting.palette.network
+        weight = next(p for p in network.parameters() if p.dim() == 4)
         assert weight.is_contiguous(memory_format=torch.channels_last) == layout
         out[layout] = cur.propose(episodes, nets)
-    assert torch.equal(out[True]["candidate_valid"], out[False]["candidate_valid"])
-    valid = out[False]["candidate_valid"]
+        g = torch.Generator().manual_seed(0)
+        shape = (2, network.config.image_channels, *cur.inpainting.geometry.shape)
+        cond, x_t = torch.randn(shape, generator=g), torch.randn(shape, generator=g)
+        mask = torch.rand(shape[:1] + (1,) + shape[2:], generator=g) < 0.3
+        with torch.no_grad():
+            eps[layout] = network(cond, x_t, mask, torch.full((2,), 500.0))
+        pixel_size = cur.inpainting.geometry.pixel_size
+    torch.testing.assert_close(eps[True], eps[False], atol=1e-4, rtol=1e-4)
+    same_validity = out[True]["candidate_valid"] == out[False]["candidate_valid"]
+    assert same_validity.float().mean() >= 0.75
+    valid = out[False]["candidate_valid"] & out[True]["candidate_valid"]
     assert valid.any()
     torch.testing.assert_close(out[True]["candidate_goals"][valid], out[False]["candidate_goals"][valid],
-                               atol=1e-4, rtol=0)
+                               atol=0.5 * pixel_size, rtol=0)
 
 
 def test_recipes_project_to_free_leaves_the_other_selectors_usable():
