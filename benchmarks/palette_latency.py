@@ -7,7 +7,8 @@ model and its own sampler settings, one torch thread by default (the overlapped 
 curriculum one core). Median wall time of each part of ``Palette.propose`` as the curriculum calls
 it: the heatmap, the masks, the sampler (the UNet's steps), marker recovery, and the average
 selector over the candidates; then the whole call with the UNet in ``channels_last`` memory
-format and, where it compiles, under ``torch.compile`` (inference only), each checked to give the
+format, in fp32 where the default samples under native bf16 autocast, and, where it compiles,
+under ``torch.compile`` (inference only), each checked to give the
 same candidates' validity and nearly the same goals as the default (the candidate-quality check).
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import time
 from pathlib import Path
 
@@ -95,16 +97,20 @@ def main() -> None:
         return out["goals"], out["valid"]
 
     ref_goals, ref_valid = candidates(palette)
-    variants = {"channels_last": lambda net: net.to(memory_format=torch.channels_last)}
+    variants = {"channels_last": lambda pal: setattr(pal, "network", pal.network.to(memory_format=torch.channels_last))}
+    if use_bf16(s.bf16, palette.device):  # what the native bf16 autocast buys against the fp32 sampler
+        variants["fp32 (sampling.bf16=false)"] = lambda pal: setattr(
+            pal, "config", dataclasses.replace(pal.config, sampling=dataclasses.replace(s, bf16=False)))
     if not args.no_compile:
-        variants["torch.compile (inference)"] = lambda net: torch.compile(net, dynamic=False)
+        variants["torch.compile (inference)"] = lambda pal: setattr(pal, "network", torch.compile(pal.network, dynamic=False))
     print("\n| UNet variant | whole propose() (ms) | vs default | same validity | max goal difference (world units) |")
     print("|---|---|---|---|---|")
     print(f"| default | {base['whole propose()']:.1f} | 1.00x | - | - |")
     for name, make in variants.items():
         pal = copy.copy(palette)
+        pal.network = copy.deepcopy(palette.network)
         try:
-            pal.network = make(copy.deepcopy(palette.network))
+            make(pal)
             t0 = time.perf_counter()
             goals_v, valid_v = candidates(pal)  # the first call compiles
             first = time.perf_counter() - t0
