@@ -76,6 +76,12 @@ def _palette(args: argparse.Namespace) -> int:
         return 0
     from pidcrl.palette.evaluate import write_palette_eval
 
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ConfigError(f"--threads must be at least 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     path = write_palette_eval(args.checkpoint, args.data, args.out, k=args.k, sampler=args.sampler, steps=args.steps,
                               episodes=args.episodes, seed=args.seed)
     print(f"wrote {path}")
@@ -191,6 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_pe.add_argument("--steps", type=int, help="model calls of the sampler (DDPM below 1,000: respaced; default: the checkpoint's)")
     p_pe.add_argument("--episodes", type=int, help="evaluate on the first N held-out episodes only")
     p_pe.add_argument("--seed", type=int, default=0)
+    p_pe.add_argument("--threads", type=int, help="torch threads (default: torch's; give 1 beside a training run, "
+                      "whose busy core would stall a second thread)")
 
     args = parser.parse_args(argv)
     try:

@@ -596,7 +596,8 @@ def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
 
     checkpoint = shipped_checkpoint(U)
     assert main(["palette", "eval", "--checkpoint", str(checkpoint), "--data", str(TEACHER), "--out",
-                 str(tmp_path / "eval"), "--episodes", "2", "--k", "2"]) == 0
+                 str(tmp_path / "eval"), "--episodes", "2", "--k", "2", "--threads", "1"]) == 0
+    assert torch.get_num_threads() == 1
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     statuses = {f"status_{s.name.lower()}" for s in MarkerStatus}
     assert set(metrics) == {"episodes", "k", "valid_fraction", "episodes_with_valid", "distance_mean", "distance_min",
@@ -614,3 +615,9 @@ def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
             assert metrics[key] == pytest.approx(value, nan_ok=True), key
     assert (tmp_path / "eval" / "grid.png").read_bytes()[:4] == b"\x89PNG"
     assert "| valid_fraction |" in (tmp_path / "eval" / "metrics.md").read_text()
+
+
+def test_palette_eval_cli_refuses_a_bad_thread_count(tmp_path, capsys):
+    assert main(["palette", "eval", "--checkpoint", "x.pt", "--data", str(TEACHER), "--out", str(tmp_path),
+                 "--threads", "0"]) == 2
+    assert "--threads must be at least 1" in capsys.readouterr().err
