@@ -595,6 +595,7 @@ def test_palette_eval_cli_writes_its_metrics_and_grid(tmp_path, one_thread):
     from pidcrl.palette.evaluate import evaluate_palette, held_out_episodes
 
     checkpoint = shipped_checkpoint(U)
+    torch.set_num_threads(2)  # --threads 1 must take it back to one (the fixture restores the caller's)
     assert main(["palette", "eval", "--checkpoint", str(checkpoint), "--data", str(TEACHER), "--out",
                  str(tmp_path / "eval"), "--episodes", "2", "--k", "2", "--threads", "1"]) == 0
     assert torch.get_num_threads() == 1
