@@ -27,7 +27,7 @@ from pidcrl.recipe import Recipe, run_recipe
 # the reference's (SAC 3 x 512, batch 512), not SACConfig's compact default (2 x 256, batch 256).
 # Measured over seeds 0-4 with that agent (docs/results.md, "The reference's agent size on
 # PointNMaze"): novelty first reached success 1.0 at 24,800 steps on average and held it on every
-# seed, OUTPACE with the same agent at 28,200, averaging at 36,250 (seeds 0-3); with the compact agent
+# seed, OUTPACE with the same agent at 28,200, averaging at 33,400; with the compact agent
 # averaging took 91,400 and OUTPACE 66,600. `--set pidcrl.selector=average` runs the paper's selector
 # (an average that lands in a wall is moved to the nearest free point, pidcrl.project_to_free);
 # `--set agent.hidden=256,256 --set agent.batch_size=256` the compact agent (the larger one costs about
