@@ -12,10 +12,10 @@ the dataset), ``palette``, ``outpace``, ``none``, the baselines ``hgg``, ``alp_g
     python recipes/point_spiralmaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_spiralmaze.py outpace --seed 0 1 2
     python recipes/point_spiralmaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on any RL phase
-    python recipes/point_spiralmaze.py none --seed 0 --set agent.hidden=512,512,512 --set agent.batch_size=512
+    python recipes/point_spiralmaze.py none --seed 0 --set agent.hidden=256,256 --set agent.batch_size=256
 """
 
-from pidcrl.agent import AIMConfig
+from pidcrl.agent import AIMConfig, SACConfig
 from pidcrl.config import TrainConfig
 from pidcrl.curricula.pidcrl import PIDCRLConfig
 from pidcrl.palette import PaletteConfig
@@ -23,10 +23,15 @@ from pidcrl.recipe import Recipe, run_recipe
 
 # PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral); evaluation
 # every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
-# 1.0 compare with its curves and Table I.
+# 1.0 compare with its curves and Table I. The agent is the reference's (SAC 3 x 512, batch 512), as
+# on U and N, where it took PIDCRL and OUTPACE alike to success 1.0 in 2.5-3x fewer steps than
+# SACConfig's compact default (docs/results.md); `--set agent.hidden=256,256 --set agent.batch_size=256`
+# runs the compact one. On a CPU with native bf16 `--set agent.bf16=true` trains it about 2.6x faster
+# (measured on PointUMaze against fp32 in docs/results.md, "bf16").
 RECIPE = Recipe(
     rl=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=1000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
-                      pidcrl=PIDCRLConfig(selector="q")),
+                   agent=SACConfig(hidden=(512, 512, 512), batch_size=512),
+                   pidcrl=PIDCRLConfig(selector="q")),
     palette=PaletteConfig(resolution=32, steps=3000),
     # the teacher converges long before this budget ends: Palette learns the curriculum from the
     # episodes before its first success (PaletteConfig.max_step)
