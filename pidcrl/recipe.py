@@ -158,9 +158,16 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
             out.append(train_with_sac_trainer(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
         else:
             resume = (args.resume or skip_existing) and not args.overwrite and has_checkpoint(run_dir)
+            # a run that died before its first checkpoint has nothing to continue: start it again
+            # (a finished run, with its summary, is never replaced without --overwrite)
+            restart = ((args.resume or skip_existing) and not args.overwrite and not resume
+                       and (run_dir / "config.json").exists() and not (run_dir / "summary.json").exists())
             if resume:
                 print(f"resume {run_dir}")
-            out.append(train(cfg, run_dir, overwrite=args.overwrite, resume=resume, progress=not args.no_progress))
+            elif restart:
+                print(f"restart {run_dir} (it has no checkpoint to resume)")
+            out.append(train(cfg, run_dir, overwrite=args.overwrite or restart, resume=resume,
+                             progress=not args.no_progress))
         print(f"wrote {out[-1]}")
     return out
 

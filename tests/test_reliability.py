@@ -319,6 +319,16 @@ def test_recipe_resume_continues_an_interrupted_run(tmp_path):
     run_recipe(point_umaze.RECIPE, argv + ["--resume"])
     assert curves_without_dataset(run) == reference
     assert json.loads((run / "summary.json").read_text())["steps"] == 600
+    # a run that died before its first checkpoint starts again under --resume, as the help says
+    for name in ("checkpoint.pt", "checkpoint.prev.pt", "summary.json"):
+        (run / name).unlink()
+    run_recipe(point_umaze.RECIPE, argv + ["--resume"])
+    assert curves_without_dataset(run) == reference
+    # a finished run without a checkpoint is not replaced
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        (run / name).unlink()
+    with pytest.raises(SystemExit):
+        run_recipe(point_umaze.RECIPE, argv + ["--resume"])
 
 
 def curves_without_dataset(run: Path) -> dict:
