@@ -28,7 +28,7 @@ from pidcrl.recipe import Recipe, run_recipe
 # SACConfig's compact default (docs/results.md); `--set agent.hidden=256,256 --set agent.batch_size=256`
 # runs the compact one. On a CPU with native bf16 `--set agent.bf16=true` trains it about 2.5x faster,
 # and PIDCRL on PointUMaze learned as fast with it as in fp32 over five seeds (docs/results.md, "bf16
-# with the reference's agent"); this maze's runs in docs/results.md use it.
+# with the reference's agent"); the comparison's runs on this maze are made with it.
 RECIPE = Recipe(
     rl=TrainConfig(maze="PointSpiralMaze", total_steps=600_000, eval_every=1000, aim=AIMConfig(penalty_coef=50.0, buffer_size=20_000),
                    agent=SACConfig(hidden=(512, 512, 512), batch_size=512),
