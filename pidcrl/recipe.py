@@ -157,11 +157,12 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
         if stock_trainer:
             out.append(train_with_sac_trainer(cfg, run_dir, overwrite=args.overwrite, progress=not args.no_progress))
         else:
-            resume = (args.resume or skip_existing) and not args.overwrite and has_checkpoint(run_dir)
+            continuing = (args.resume or skip_existing) and not args.overwrite
+            resume = continuing and has_checkpoint(run_dir)
             # a run that died before its first checkpoint has nothing to continue: start it again
             # (a finished run, with its summary, is never replaced without --overwrite)
-            restart = ((args.resume or skip_existing) and not args.overwrite and not resume
-                       and (run_dir / "config.json").exists() and not (run_dir / "summary.json").exists())
+            restart = (continuing and not resume and (run_dir / "config.json").exists()
+                       and not (run_dir / "summary.json").exists())
             if resume:
                 print(f"resume {run_dir}")
             elif restart:
