@@ -177,6 +177,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_sweep.add_argument("--no-report", action="store_true", help="skip the report per maze")
     p_sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
+    p_sel = sub.add_parser("selection", help="replay a PIDCRL run's goal selection on its last episodes",
+                           description="Rebuilds a PIDCRL run from its checkpoint and proposes goals again from its "
+                           "last episodes: where along the maze the candidates lie against the episode's frontier, "
+                           "and where the selector puts its probability (candidates.csv, selection.md, selection.png).")
+    p_sel.add_argument("run", type=Path, help="a PIDCRL run directory with a checkpoint")
+    p_sel.add_argument("--out", type=Path, required=True, help="folder for candidates.csv, selection.md, selection.png")
+    p_sel.add_argument("--episodes", type=int, default=50, help="how many of the last episodes (default %(default)s)")
+    p_sel.add_argument("--seed", type=int, default=0, help="seed of the proposal's masks and noise")
+    p_sel.add_argument("--threads", type=int, default=1, help="torch threads (default 1, beside a training run)")
+
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
     p_pt = pal.add_parser("train", help="train Palette on a recorded teacher dataset")
@@ -223,6 +233,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"wrote {shown}" + (" and its figures" if path.name == "report.md" else ""))
         elif args.command == "sweep":
             return _sweep(args)
+        elif args.command == "selection":
+            import torch
+
+            from pidcrl.diagnostics import write_selection_diagnosis
+
+            if args.threads < 1 or args.episodes < 1:
+                raise ConfigError("--threads and --episodes must be at least 1")
+            torch.set_num_threads(args.threads)
+            path = write_selection_diagnosis(args.run, args.out, episodes=args.episodes, seed=args.seed)
+            print(path.read_text())
+            print(f"wrote {path}")
         elif args.command == "train":
             _run(TrainConfig(maze=args.maze), args)
         elif args.command == "mazes":
