@@ -186,6 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_sel.add_argument("--episodes", type=int, default=50, help="how many of the last episodes (default %(default)s)")
     p_sel.add_argument("--seed", type=int, default=0, help="seed of the proposal's masks and noise")
     p_sel.add_argument("--threads", type=int, default=1, help="torch threads (default 1, beside a training run)")
+    p_sel.add_argument("--set", dest="overrides", action="append", default=[], metavar="pidcrl.KEY=VALUE",
+                       help="what another selector or temperature would choose on the same episodes, "
+                       "e.g. --set pidcrl.selector=novelty (repeatable)")
 
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
@@ -241,7 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.threads < 1 or args.episodes < 1:
                 raise ConfigError("--threads and --episodes must be at least 1")
             torch.set_num_threads(args.threads)
-            path = write_selection_diagnosis(args.run, args.out, episodes=args.episodes, seed=args.seed)
+            path = write_selection_diagnosis(args.run, args.out, episodes=args.episodes, seed=args.seed,
+                                             overrides=args.overrides)
             print(path.read_text())
             print(f"wrote {path}")
         elif args.command == "train":

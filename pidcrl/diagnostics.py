@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from tensordict import TensorDictBase
 
 from pidcrl.agent import make_aim, make_sac_agent
 from pidcrl.checkpoint import CheckpointError
-from pidcrl.config import ConfigError, TrainConfig
+from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.curricula import AgentNetworks, make_curriculum
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.run_state import load_run_checkpoint
@@ -130,16 +131,20 @@ def last_episodes(data: TensorDictBase, *, cursor: int, capacity: int, horizon: 
     return data[index.reshape(-1)].reshape(count, horizon)
 
 
-def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0) -> SelectionDiagnosis:
+def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0,
+                       overrides: Sequence[str] = ()) -> SelectionDiagnosis:
     """Replays a PIDCRL run's proposal on its last ``episodes`` episodes (see the module docstring).
 
     Args:
         run_dir: a PIDCRL run directory with a checkpoint.
         episodes: how many of the last finished episodes to propose from.
         seed: seed of the proposal's masks, sampling noise and softmax draw.
+        overrides: ``pidcrl.KEY=VALUE`` changes to the run's curriculum settings, to ask what
+            another selector or temperature would choose on the same episodes and networks
+            (for example ``["pidcrl.selector=novelty"]``).
 
     Raises:
-        ConfigError: the run is not a PIDCRL run.
+        ConfigError: the run is not a PIDCRL run, or an override is not a ``pidcrl.`` key.
         CheckpointError: no readable checkpoint.
     """
     run_dir = Path(run_dir)
@@ -148,6 +153,11 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
     if cfg.curriculum != "pidcrl":
         raise ConfigError(f"{run_dir} is a {cfg.curriculum!r} run; the selection diagnosis replays PIDCRL's "
                           "proposals, so give it a PIDCRL run directory")
+    foreign = [o for o in overrides if not o.strip().startswith("pidcrl.")]
+    if foreign:
+        raise ConfigError(f"{', '.join(foreign)}: only the curriculum's settings (pidcrl.KEY=VALUE) can change "
+                          "here; the networks are the checkpoint's")
+    cfg = apply_overrides(cfg, overrides).validate()
     spec = get_maze(cfg.maze)
     env, _ = make_run_envs(cfg, spec)
     agent = make_sac_agent(env, spec, cfg.agent)
@@ -200,12 +210,12 @@ _LABELS = {
 
 
 def write_selection_diagnosis(run_dir: str | Path, out: str | Path, *, episodes: int = 50, seed: int = 0,
-                              panels: int = 4) -> Path:
+                              overrides: Sequence[str] = (), panels: int = 4) -> Path:
     """:func:`diagnose_selection` written to ``out``: ``candidates.csv`` (one row per candidate),
     ``selection.md`` (the summary) and ``selection.png`` (``panels`` of the last episodes: the
     episode's path, the candidates sized by their probability, the chosen goal as a cross). Returns the
-    Markdown file's path."""
-    d = diagnose_selection(run_dir, episodes=episodes, seed=seed)
+    Markdown file's path. ``overrides``: see :func:`diagnose_selection`."""
+    d = diagnose_selection(run_dir, episodes=episodes, seed=seed, overrides=overrides)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "candidates.csv", "w", newline="") as f:
@@ -219,7 +229,8 @@ def write_selection_diagnosis(run_dir: str | Path, out: str | Path, *, episodes:
     lines = [f"# Goal selection of `{run_dir}`", "",
              f"{d.maze}, selector `{d.selector}` (temperature {d.temperature:g}), the checkpoint at step {d.step:,}: "
              f"the proposal replayed on the run's last {s['episodes']} episodes "
-             "(`pidcrl selection`). Path progress: 0 % in the start's cell, 100 % in the final goal's.", "",
+             f"(`pidcrl selection`{''.join(' --set ' + o for o in overrides)}). "
+             "Path progress: 0 % in the start's cell, 100 % in the final goal's.", "",
              "| mean path progress of | |", "|---|---|"]
     lines += [f"| {label} | {_pct(s[key])} |" for key, label in _LABELS.items()]
     lines += ["", "| | |", "|---|---|",

@@ -59,6 +59,12 @@ def test_selection_diagnosis_replays_the_runs_selector(q_run, tmp_path, capsys):
     assert len(rows) == 12 and {r["valid"] for r in rows} <= {"0", "1"}
     assert (tmp_path / "sel" / "selection.png").read_bytes()[:4] == b"\x89PNG"
 
+    # another selector on the same episodes and networks: averaging has no scores
+    avg = diagnose_selection(q_run, episodes=3, overrides=["pidcrl.selector=average"])
+    assert avg.selector == "average" and np.isnan(avg.probs).all() and "largest_probability" not in avg.summary()
+    with pytest.raises(ConfigError, match="only the curriculum's settings"):
+        diagnose_selection(q_run, overrides=["agent.batch_size=3"])
+
 
 def test_selection_diagnosis_refuses_a_run_without_pidcrl(tmp_path, capsys):
     run = tmp_path / "none"
