@@ -16,7 +16,7 @@ from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, read_csv_columns
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
-           "steps_to_success", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report",
+           "steps_to_success", "unfinished", "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report",
            "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
@@ -32,6 +32,28 @@ def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | Non
         return None
     hit = np.nonzero(cols["success_rate"] >= level - 1e-9)[0]
     return float(cols["step"][hit[0]]) if len(hit) else None
+
+
+def unfinished(eval_csv: str | Path) -> tuple[float, float] | None:
+    """``(last evaluated step, step budget)`` of a run that has not finished: its directory holds
+    a ``config.json`` but no ``summary.json`` (the loop writes it when a run ends) and its curve
+    stops short of the budget; ``None`` for a finished run, or a curve of another source."""
+    run = Path(eval_csv).parent
+    if (run / "summary.json").is_file() or not (run / "config.json").is_file():
+        return None
+    budget = json.loads((run / "config.json").read_text()).get("total_steps")
+    cols = read_csv_columns(eval_csv)
+    last = float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0
+    return (last, float(budget)) if budget and last < budget else None
+
+
+def seed_cell(eval_csv: str | Path, hit: float | None) -> str:
+    """A seed's entry in a steps-to-success column: the steps, "-" for a finished run that never
+    got there, "- (unfinished, 165k of 600k)" for one that has not got there yet."""
+    if hit is not None:
+        return f"{hit:,.0f}"
+    left = unfinished(eval_csv)
+    return "-" if left is None else f"- (unfinished, {_steps_k(left[0])} of {_steps_k(left[1])})"
 
 
 def find_runs(directory: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -194,7 +216,7 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
             steps = f"- ({len(s['reached'])} of {len(paths)} seeds reach it)"
         else:
             steps = "-"
-        per_seed = ", ".join("-" if h is None else f"{h:,.0f}" for h in s["hits"])
+        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, s["hits"]))
         final = f"{np.mean(s['final']):.2f}" if s["final"] else "-"
         wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
         share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pidcrl.report import find_runs, report_tables, steps_to_success, write_report
+from pidcrl.report import find_runs, report_tables, seed_cell, steps_to_success, write_report
 
 __all__ = ["PAPER_TABLE_I", "Comparison", "Manifest", "ResultsError", "load_manifest", "table1", "update_markdown",
            "write_results"]
@@ -220,7 +220,7 @@ def table1(manifest: Manifest) -> str:
         else:
             measured = _steps(reached[0]) if reached else "-"
         measured += f" ({len(reached)} / {len(hits)})"
-        per_seed = ", ".join("-" if h is None else _steps(h) for h in hits)
+        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, hits))
         lines.append(f"| {row['maze']} | {row['label']} | {c.id} | {measured} | {per_seed} | {paper} |")
     return "\n".join(lines)
 

@@ -43,6 +43,20 @@ def test_report_table_and_figure(tmp_path):
     assert (tmp_path / "rep" / "final_distance.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_a_run_that_has_not_finished_says_so_in_its_seed_cell(tmp_path):
+    import json
+
+    running = tmp_path / "m" / "seed0"
+    _eval_csv(running / "eval.csv", [0, 0.5, 0.5])
+    (running / "config.json").write_text(json.dumps({"total_steps": 600_000}))
+    done = tmp_path / "m" / "seed1"
+    _eval_csv(done / "eval.csv", [0, 0, 0])
+    (done / "config.json").write_text(json.dumps({"total_steps": 3_000}))
+    (done / "summary.json").write_text('{"wall_time_s": 30.0}')
+    assert main(["report", f"M={tmp_path / 'm'}", "--out", str(tmp_path / "rep")]) == 0
+    assert "| M | 2 | - | - | - (unfinished, 3k of 600k), - |" in (tmp_path / "rep" / "report.md").read_text()
+
+
 def test_curriculum_picture(tmp_path):
     path = tmp_path / "curriculum.csv"
     with open(path, "w", newline="") as f:
