@@ -226,10 +226,11 @@ def write_selection_diagnosis(run_dir: str | Path, out: str | Path, *, episodes:
                 w.writerow([e, j, int(d.valid[e, j]), *(_fmt(v) for v in (*d.goals[e, j], d.progress[e, j],
                                                                             d.scores[e, j], d.probs[e, j]))])
     s = d.summary()
+    temperature = f" (temperature {d.temperature:g})" if "largest_probability" in s else ""
     lines = [f"# Goal selection of `{run_dir}`", "",
-             f"{d.maze}, selector `{d.selector}` (temperature {d.temperature:g}), the checkpoint at step {d.step:,}: "
+             f"{d.maze}, selector `{d.selector}`{temperature}, the checkpoint at step {d.step:,}: "
              f"the proposal replayed on the run's last {s['episodes']} episodes "
-             f"(`pidcrl selection`{''.join(' --set ' + o for o in overrides)}). "
+             f"(`pidcrl selection {run_dir} --episodes {s['episodes']}{''.join(' --set ' + o for o in overrides)}`). "
              "Path progress: 0 % in the start's cell, 100 % in the final goal's.", "",
              "| mean path progress of | |", "|---|---|"]
     lines += [f"| {label} | {_pct(s[key])} |" for key, label in _LABELS.items()]
