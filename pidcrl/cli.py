@@ -189,6 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_sel.add_argument("--set", dest="overrides", action="append", default=[], metavar="pidcrl.KEY=VALUE",
                        help="what another selector or temperature would choose on the same episodes, "
                        "e.g. --set pidcrl.selector=novelty (repeatable)")
+    p_sel.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p_pal = sub.add_parser("palette", help="train or evaluate the Palette inpainting model")
     pal = p_pal.add_subparsers(dest="palette_command", required=True)
@@ -245,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ConfigError("--threads and --episodes must be at least 1")
             torch.set_num_threads(args.threads)
             path = write_selection_diagnosis(args.run, args.out, episodes=args.episodes, seed=args.seed,
-                                             overrides=args.overrides)
+                                             overrides=args.overrides, progress=not args.no_progress)
             print(path.read_text())
             print(f"wrote {path}")
         elif args.command == "train":

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from tqdm.auto import tqdm
 
 from pidcrl.agent import make_aim, make_sac_agent
 from pidcrl.checkpoint import CheckpointError
@@ -132,7 +133,7 @@ def last_episodes(data: TensorDictBase, *, cursor: int, capacity: int, horizon: 
 
 
 def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0,
-                       overrides: Sequence[str] = ()) -> SelectionDiagnosis:
+                       overrides: Sequence[str] = (), progress: bool = False) -> SelectionDiagnosis:
     """Replays a PIDCRL run's proposal on its last ``episodes`` episodes (see the module docstring).
 
     Args:
@@ -142,6 +143,7 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
         overrides: ``pidcrl.KEY=VALUE`` changes to the run's curriculum settings, to ask what
             another selector or temperature would choose on the same episodes and networks
             (for example ``["pidcrl.selector=novelty"]``).
+        progress: show a progress bar over the episodes.
 
     Raises:
         ConfigError: the run is not a PIDCRL run, or an override is not a ``pidcrl.`` key.
@@ -173,7 +175,7 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
                         horizon=spec.horizon, count=episodes)
     rows = []
     with torch.no_grad():
-        for i in range(eps.shape[0]):
+        for i in tqdm(range(eps.shape[0]), disable=not progress, unit="episode", desc="proposals"):
             ep = eps[i:i + 1]
             td = curriculum.propose(ep, networks)
             selector = curriculum.selector
@@ -184,7 +186,7 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
                 probs = td[selector.probs_key][0].float()
             else:
                 scores = probs = torch.full(valid.shape, torch.nan)
-            rows.append((_progress(spec, ep["next", "achieved_goal"][0]).max(), _progress(spec, ep["desired_goal"][0, :1])[0],
+            rows.append((np.nanmax(_progress(spec, ep["next", "achieved_goal"][0])), _progress(spec, ep["desired_goal"][0, :1])[0],
                          torch.where(valid[:, None], goals, torch.nan).numpy(), valid.numpy(), scores.numpy(),
                          probs.numpy(), td["curriculum_goal"][0].double().numpy(),
                          ep["next", "achieved_goal"][0].double().numpy()))
@@ -210,12 +212,12 @@ _LABELS = {
 
 
 def write_selection_diagnosis(run_dir: str | Path, out: str | Path, *, episodes: int = 50, seed: int = 0,
-                              overrides: Sequence[str] = (), panels: int = 4) -> Path:
+                              overrides: Sequence[str] = (), panels: int = 4, progress: bool = False) -> Path:
     """:func:`diagnose_selection` written to ``out``: ``candidates.csv`` (one row per candidate),
     ``selection.md`` (the summary) and ``selection.png`` (``panels`` of the last episodes: the
     episode's path, the candidates sized by their probability, the chosen goal as a cross). Returns the
-    Markdown file's path. ``overrides``: see :func:`diagnose_selection`."""
-    d = diagnose_selection(run_dir, episodes=episodes, seed=seed, overrides=overrides)
+    Markdown file's path. ``overrides``, ``progress``: see :func:`diagnose_selection`."""
+    d = diagnose_selection(run_dir, episodes=episodes, seed=seed, overrides=overrides, progress=progress)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "candidates.csv", "w", newline="") as f:
