@@ -73,3 +73,27 @@ def test_selection_diagnosis_refuses_a_run_without_pidcrl(tmp_path, capsys):
         diagnose_selection(run)
     assert main(["selection", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_selection_summary_on_hand_made_proposals():
+    from pidcrl.diagnostics import SelectionDiagnosis
+
+    nan = np.nan
+    # two episodes, 3 candidates: episode 0's selector prefers the candidate behind the frontier
+    progress = np.array([[0.1, 0.5, 0.9], [0.2, nan, 0.6]])
+    valid = np.array([[True, True, True], [True, False, True]])
+    probs = np.array([[0.7, 0.2, 0.1], [0.5, 0.0, 0.5]])
+    scores = np.array([[3.0, 2.0, 1.0], [0.0, nan, 0.0]])
+    d = SelectionDiagnosis(maze="PointUMaze", selector="q", temperature=1.0, step=10, frontier=np.array([0.3, 0.4]),
+                           episode_goal=np.array([0.2, 0.3]), goals=np.zeros((2, 3, 2)), valid=valid, progress=progress,
+                           scores=scores, probs=probs, chosen_progress=np.array([0.1, 0.6]),
+                           chosen_goal=np.zeros((2, 2)), positions=np.zeros((2, 4, 2)))
+    s = d.summary()
+    assert s["valid_fraction"] == pytest.approx(5 / 6)
+    assert s["candidates"] == pytest.approx(np.mean([0.1, 0.5, 0.9, 0.2, 0.6]))
+    assert s["farthest_candidate"] == pytest.approx(0.75) and s["chosen"] == pytest.approx(0.35)
+    assert s["candidates_beyond_frontier"] == pytest.approx(3 / 5) and s["episodes_with_a_candidate_beyond"] == 1.0
+    assert s["probability_beyond_frontier"] == pytest.approx((0.3 + 0.5) / 2)
+    assert s["largest_probability"] == pytest.approx(0.6)
+    # episode 0: scores fall as progress rises (rho -1); episode 1 has 2 valid candidates only
+    assert s["score_progress_rank_correlation"] == pytest.approx(-1.0)
