@@ -146,7 +146,8 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
         progress: show a progress bar over the episodes.
 
     Raises:
-        ConfigError: the run is not a PIDCRL run, or an override is not a ``pidcrl.`` key.
+        ConfigError: the run is not a PIDCRL run, its replay buffer holds cut episodes
+            (``random_walk_buffer > 0``), or an override is not a ``pidcrl.`` key.
         CheckpointError: no readable checkpoint.
     """
     run_dir = Path(run_dir)
@@ -155,6 +156,10 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
     if cfg.curriculum != "pidcrl":
         raise ConfigError(f"{run_dir} is a {cfg.curriculum!r} run; the selection diagnosis replays PIDCRL's "
                           "proposals, so give it a PIDCRL run directory")
+    if cfg.random_walk_buffer > 0:
+        raise ConfigError(f"{run_dir} kept its random-walk transitions apart (random_walk_buffer="
+                          f"{cfg.random_walk_buffer:g}), so its replay buffer holds cut episodes; the selection "
+                          "diagnosis needs whole ones, from a run with random_walk_buffer=0")
     foreign = [o for o in overrides if not o.strip().startswith("pidcrl.")]
     if foreign:
         raise ConfigError(f"{', '.join(foreign)}: only the curriculum's settings (pidcrl.KEY=VALUE) can change "

@@ -71,6 +71,10 @@ def test_selection_diagnosis_refuses_a_run_without_pidcrl(tmp_path, capsys):
     train(tiny_config("total_steps=200"), run, progress=False)
     with pytest.raises(ConfigError, match="give it a PIDCRL run directory"):
         diagnose_selection(run)
+    walk = tmp_path / "walk"
+    train(tiny_config("total_steps=200", "curriculum=pidcrl", "pidcrl.k=2", "random_walk_buffer=0.2"), walk, progress=False)
+    with pytest.raises(ConfigError, match="holds cut episodes"):
+        diagnose_selection(walk)
     assert main(["selection", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
     assert "no config.json" in capsys.readouterr().err
 
