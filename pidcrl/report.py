@@ -15,9 +15,8 @@ import numpy as np
 from pidcrl.mazes import get_maze
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, read_csv_columns
 
-__all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals",
-           "steps_to_success", "unfinished", "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report",
-           "report_tables"]
+__all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "steps_to_success", "unfinished",
+           "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report", "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
 # widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
