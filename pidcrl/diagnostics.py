@@ -29,7 +29,7 @@ from pidcrl.agent import make_aim, make_sac_agent
 from pidcrl.checkpoint import CheckpointError
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.curricula import AgentNetworks, make_curriculum
-from pidcrl.mazes import MazeSpec, get_maze
+from pidcrl.mazes import get_maze
 from pidcrl.run_state import load_run_checkpoint
 from pidcrl.train import make_run_envs
 from pidcrl.transforms.goal_selection import ScoreSelection
@@ -128,8 +128,8 @@ def last_episodes(data: TensorDictBase, *, cursor: int, capacity: int, horizon: 
                               f"({horizon}); let the run go further first")
     count = min(count, n // horizon)
     end = cursor if n >= capacity else n  # wrapped: the newest rows end just before the cursor
-    index = (torch.arange(end - count * horizon, end) % n).reshape(count, horizon)
-    return data[index.reshape(-1)].reshape(count, horizon)
+    index = torch.arange(end - count * horizon, end) % n
+    return data[index].reshape(count, horizon)
 
 
 def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0,
@@ -191,20 +191,17 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
                 probs = td[selector.probs_key][0].float()
             else:
                 scores = probs = torch.full(valid.shape, torch.nan)
-            rows.append((np.nanmax(_progress(spec, ep["next", "achieved_goal"][0])), _progress(spec, ep["desired_goal"][0, :1])[0],
-                         torch.where(valid[:, None], goals, torch.nan).numpy(), valid.numpy(), scores.numpy(),
-                         probs.numpy(), td["curriculum_goal"][0].double().numpy(),
-                         ep["next", "achieved_goal"][0].double().numpy()))
-    frontier, own, goals, valid, scores, probs, chosen, positions = (np.stack(c) for c in zip(*rows))
+            rows.append((torch.where(valid[:, None], goals, torch.nan).numpy(), valid.numpy(), scores.numpy(),
+                         probs.numpy(), td["curriculum_goal"][0].double().numpy()))
+    goals, valid, scores, probs, chosen = (np.stack(c) for c in zip(*rows))
+    positions = eps["next", "achieved_goal"].double().numpy()  # [E, T, 2]
+    episode_goals = eps["desired_goal"][:, 0].double().numpy()  # the curriculum goal each episode began with
     progress = np.where(valid, spec.path_progress(np.nan_to_num(goals).astype(np.float64)), np.nan)
     return SelectionDiagnosis(maze=spec.name, selector=cfg.pidcrl.selector, temperature=cfg.pidcrl.temperature,
-                              step=int(state["step"]), frontier=frontier, episode_goal=own, goals=goals, valid=valid,
+                              step=int(state["step"]), frontier=np.nanmax(spec.path_progress(positions), axis=1),
+                              episode_goal=spec.path_progress(episode_goals), goals=goals, valid=valid,
                               progress=progress, scores=scores, probs=probs,
                               chosen_progress=spec.path_progress(chosen), chosen_goal=chosen, positions=positions)
-
-
-def _progress(spec: MazeSpec, points: torch.Tensor) -> np.ndarray:
-    return spec.path_progress(points.detach().double().cpu().numpy())
 
 
 _LABELS = {
