@@ -252,10 +252,12 @@ def truncate_after(run_dir: Path, step: int) -> None:
     for path in paths:
         if not path.is_file():
             continue
-        lines = path.read_text().splitlines(keepends=True)
+        with path.open(newline="") as f:  # the rows' own line ends (csv writes "\r\n"), kept as they are
+            lines = f.read().splitlines(keepends=True)
         kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
         if len(kept) != len(lines):
-            path.write_text("".join(kept))
+            with path.open("w", newline="") as f:
+                f.write("".join(kept))
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:

@@ -46,10 +46,14 @@ def snapshot(folder: Path) -> dict:
 
 
 def curves(run: Path) -> dict:
-    """What must match between an interrupted-and-resumed run and an uninterrupted one."""
-    evals = [line.rsplit(",", 1)[0] for line in (run / "eval.csv").read_text().splitlines()]  # minus wall time
-    logs = {str(p.relative_to(run)): p.read_text() for p in sorted((run / "logs").rglob("*.csv"))}
-    return {"eval": evals, "curriculum": (run / "curriculum.csv").read_text(),
+    """What must match between an interrupted-and-resumed run and an uninterrupted one, byte for
+    byte (line ends included: a resume rewrites the rows it keeps)."""
+    evals = []
+    for line in (run / "eval.csv").read_bytes().split(b"\n"):
+        row = line.rstrip(b"\r")
+        evals.append(row.rsplit(b",", 1)[0] + line[len(row):])  # minus the wall time, with the line's end
+    logs = {str(p.relative_to(run)): p.read_bytes() for p in sorted((run / "logs").rglob("*.csv"))}
+    return {"eval": evals, "curriculum": (run / "curriculum.csv").read_bytes(),
             "dataset": (run / "dataset" / "episodes.bin").read_bytes(), "logs": logs}
 
 
