@@ -6,7 +6,6 @@ bit for bit.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import random
@@ -23,6 +22,7 @@ from torchrl.envs import EnvBase
 from pidcrl.agent import SACAgent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
+from pidcrl.csvfiles import append_rows, truncate_rows_after
 from pidcrl.curricula import CURRICULA, Curriculum
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
@@ -37,13 +37,6 @@ CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
 CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
-
-
-def append_rows(path: Path, rows, *, mode: str = "a") -> None:
-    """Appends rows to a CSV file (``mode="w"`` starts it), closed after each write so a
-    person can open it while the run goes on."""
-    with Path(path).open(mode, newline="") as f:
-        csv.writer(f).writerows(rows)
 
 
 def eval_row(step: int, result: dict, *, train_success: float, wall_time_s: float) -> list:
@@ -248,16 +241,8 @@ def _check_same_run(saved: dict, given: dict, run_dir: Path) -> None:
 
 def truncate_after(run_dir: Path, step: int) -> None:
     """Drops the rows written after the checkpoint at ``step`` from the run's CSV files."""
-    paths = [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]
-    for path in paths:
-        if not path.is_file():
-            continue
-        with path.open(newline="") as f:  # the rows' own line ends (csv writes "\r\n"), kept as they are
-            lines = f.read().splitlines(keepends=True)
-        kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
-        if len(kept) != len(lines):
-            with path.open("w", newline="") as f:
-                f.write("".join(kept))
+    for path in [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]:
+        truncate_rows_after(path, step)
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:

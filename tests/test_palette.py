@@ -412,6 +412,8 @@ def test_resume_equals_uninterrupted_and_refusals(tmp_path):
         torch.testing.assert_close(a, b)
     rows = [r.split(",")[0] for r in (tmp_path / "half" / "train_log.csv").read_text().splitlines()[1:]]
     assert rows == ["50", "60"]
+    lines = (tmp_path / "half" / "train_log.csv").read_bytes().splitlines(keepends=True)
+    assert all(ln.endswith(b"\r\n") for ln in lines)  # one kind of line end, the header's too, after the resume
     before = (tmp_path / "full" / "palette.pt").read_bytes()
     with pytest.raises(ConfigError, match="--resume .* --overwrite"):
         train_palette(cfg, data, tmp_path / "full", progress=False)

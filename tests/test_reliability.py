@@ -482,3 +482,20 @@ def test_overlapped_curriculum_gives_the_same_run(tmp_path):
     for name in ("a", "b"):
         train(run_config(*extra, "pidcrl.selector=aim_q", "overlap_curriculum=true"), tmp_path / name, progress=False)
     assert curves_without_dataset(tmp_path / "a") == curves_without_dataset(tmp_path / "b")
+
+
+def test_truncate_rows_after_keeps_the_header_and_line_ends(tmp_path):
+    """A resume drops the rows past its checkpoint and leaves every other byte as it was."""
+    from pidcrl.csvfiles import append_rows, truncate_rows_after
+
+    path = tmp_path / "log.csv"
+    append_rows(path, [["step", "value"]], mode="w")
+    append_rows(path, [[100, 0.5], [200, 0.25], [300, 0.125]])
+    whole = path.read_bytes()
+    assert whole.count(b"\r\n") == 4  # csv's own line ends
+    truncate_rows_after(path, 200)
+    assert path.read_bytes() == b"step,value\r\n100,0.5\r\n200,0.25\r\n"
+    truncate_rows_after(path, 200)  # nothing past the step: the file is left alone
+    assert path.read_bytes() == b"step,value\r\n100,0.5\r\n200,0.25\r\n"
+    truncate_rows_after(tmp_path / "missing.csv", 0)  # no file, nothing to do
+    assert not (tmp_path / "missing.csv").exists()

@@ -28,6 +28,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pidcrl.csvfiles import append_rows, truncate_rows_after
 from pidcrl.dataset import load_trajectories
 from pidcrl.hardware import autocast_bf16, resolve_device
 from pidcrl.image import draw_goal
@@ -37,6 +38,8 @@ from pidcrl.palette.diffusion import palette_loss
 from pidcrl.palette.model import Palette, PaletteConfig, use_bf16
 
 __all__ = ["train_palette", "select_episodes", "split_episodes", "training_batch"]
+
+LOG_COLUMNS = ["step", "loss", "lr", "wall_time_s"]  # train_log.csv
 
 
 def select_episodes(dataset: TensorDict, max_step: int) -> TensorDict:
@@ -162,10 +165,9 @@ def train_palette(
 
     log_path = out / "train_log.csv"
     if state is None or not log_path.exists():
-        log_path.write_text("step,loss,lr,wall_time_s\n")
+        append_rows(log_path, [LOG_COLUMNS], mode="w")
     else:  # drop rows logged after the checkpoint (a crash between checkpoints)
-        rows = log_path.read_text().splitlines()
-        log_path.write_text("\n".join([rows[0]] + [r for r in rows[1:] if int(r.split(",")[0]) <= step]) + "\n")
+        truncate_rows_after(log_path, step)
 
     bf16 = use_bf16(cfg.bf16, device)
     threads = torch.get_num_threads()
