@@ -7,8 +7,8 @@ import os
 import platform
 from pathlib import Path
 
-__all__ = ["cpu_model", "cpu_has_bf16", "describe", "resolve_device", "check_device", "bf16_native",
-           "autocast_bf16"]
+__all__ = ["cpu_model", "cpu_has_bf16", "describe", "machine_record", "resolve_device", "check_device",
+           "bf16_native", "autocast_bf16"]
 
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
@@ -35,6 +35,29 @@ def cpu_has_bf16() -> bool:
     elsewhere bf16 autocast is emulated and slower than fp32."""
     flags = set(_cpuinfo().split())
     return any(f in flags for f in _BF16_FLAGS)
+
+
+@functools.cache
+def _code_commit() -> str | None:
+    """The git commit of the checkout pidcrl is imported from, ``None`` outside a git checkout."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def machine_record() -> dict:
+    """Where a result was measured, for the files that keep it (a run's ``summary.json``): CPU
+    model, cores, whether bf16 is native, the torch version and pidcrl's git commit (``None``
+    outside a checkout)."""
+    import torch
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "bf16_native": cpu_has_bf16(),
+            "torch": torch.__version__, "pidcrl_commit": _code_commit()}
 
 
 def check_device(name: str, key: str = "device") -> None:

@@ -23,6 +23,7 @@ from pidcrl.agent import SACAgent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.csvfiles import append_rows, truncate_rows_after
+from pidcrl.hardware import machine_record
 from pidcrl.curricula import CURRICULA, Curriculum
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
@@ -61,10 +62,12 @@ def solved_reason(evaluations: int) -> str:
 
 def finish_run(run_dir: Path, cfg: TrainConfig, summary: dict, *, curriculum: Curriculum | None = None) -> None:
     """The end of a run: ``summary.json`` (``summary``, then the curriculum's own statistics when it
-    keeps them), ``success.png`` and ``curriculum.png`` (the goals on the maze)."""
+    keeps them, then the machine and commit that finished it: :func:`pidcrl.hardware.machine_record`),
+    ``success.png`` and ``curriculum.png`` (the goals on the maze)."""
     run_dir = Path(run_dir)
     stats = {"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {}
-    (run_dir / "summary.json").write_text(json.dumps({**summary, **stats}, indent=2) + "\n")
+    record = {**summary, **stats, "finished_on": machine_record()}
+    (run_dir / "summary.json").write_text(json.dumps(record, indent=2) + "\n")
     spec = get_maze(cfg.maze)
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [run_dir / "eval.csv"]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")

@@ -378,6 +378,8 @@ def test_baseline_run_resumes_like_one_long_run_and_reports_its_goals(tmp_path, 
     assert (tmp_path / "report" / f"goals_{name}.png").stat().st_size > 0
     summary = json.loads((tmp_path / "long" / "summary.json").read_text())
     assert summary["curriculum_stats"]
+    machine = summary["finished_on"]  # where the figures were measured
+    assert machine["cpu"] and isinstance(machine["bf16_native"], bool) and machine["torch"] == torch.__version__
 
 
 @pytest.mark.parametrize("maze", ["PointNMaze", "PointSpiralMaze"])
