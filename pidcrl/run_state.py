@@ -23,8 +23,8 @@ from pidcrl.agent import SACAgent
 from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.csvfiles import append_rows, truncate_rows_after
-from pidcrl.hardware import machine_record
 from pidcrl.curricula import CURRICULA, Curriculum
+from pidcrl.hardware import machine_record
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
 from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
