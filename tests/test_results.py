@@ -145,6 +145,25 @@ def test_the_repository_manifest_covers_the_results_document():
         in table1(manifest)
 
 
+def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
+    # the `pidcrl report` command quoted for each comparison names the manifest's labels, references,
+    # rank tests, --out and --title, so the two cannot drift apart
+    manifest = load_manifest(ROOT / "docs" / "results" / "manifest.toml")
+    text = (ROOT / "docs" / "results.md").read_text()
+    commands = re.findall(r"^pidcrl report .*?(?=^```)", text, re.MULTILINE | re.DOTALL)
+    for comparison in manifest.comparisons.values():
+        out = comparison.out.relative_to(ROOT).as_posix()
+        quoted = [c for c in commands if re.search(rf"--out {re.escape(out)}(\s|$)", c)]
+        assert len(quoted) == 1, f"docs/results.md should quote one `pidcrl report ... --out {out}`"
+        command = quoted[0]
+        labels = sorted(re.findall(r'"([^"=]+)=', command))
+        assert labels == sorted([*comparison.groups, *comparison.references]), comparison.id
+        for a, b in comparison.compare:
+            assert f'--compare "{a}" "{b}"' in command, (comparison.id, a, b)
+        assert command.count("--compare") == len(comparison.compare), comparison.id
+        assert f'--title "{comparison.title}"' in command, comparison.id
+
+
 def test_a_comparison_sets_its_goal_window(tmp_path):
     manifest, doc = _fixture(tmp_path)
     text = manifest.read_text().replace('compare = [["A", "B"]]', 'compare = [["A", "B"]]\ngoal_window = 2000')
