@@ -147,7 +147,7 @@ def test_the_repository_manifest_covers_the_results_document():
 
 def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
     # the `pidcrl report` command quoted for each comparison names the manifest's labels, references,
-    # rank tests, --out and --title, so the two cannot drift apart
+    # rank tests, --out, --title and --goal-window, so the two cannot drift apart
     manifest = load_manifest(ROOT / "docs" / "results" / "manifest.toml")
     text = (ROOT / "docs" / "results.md").read_text()
     commands = re.findall(r"^pidcrl report .*?(?=^```)", text, re.MULTILINE | re.DOTALL)
@@ -162,6 +162,8 @@ def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
             assert f'--compare "{a}" "{b}"' in command, (comparison.id, a, b)
         assert command.count("--compare") == len(comparison.compare), comparison.id
         assert f'--title "{comparison.title}"' in command, comparison.id
+        window = re.search(r"--goal-window (\d+)", command)
+        assert (int(window.group(1)) if window else None) == comparison.goal_window, comparison.id
 
 
 def test_a_comparison_sets_its_goal_window(tmp_path):
