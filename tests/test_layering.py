@@ -13,12 +13,12 @@ def _layout_order() -> list[str]:
     """The README's Layout block, bottom layer first: one top-level module or subpackage a line."""
     readme = (ROOT / "README.md").read_text()
     block = readme.split("## Layout", 1)[1].split("```", 2)[1]
+    # A line's first column names one module or subpackage ("pidcrl/geometry.py", "pidcrl/envs/"),
+    # or several modules of one layer ("pidcrl/recipe.py, cli.py, recipes/": recipes/ is not pidcrl's).
     order = []
     for line in block.splitlines():
-        for name in re.findall(r"pidcrl/(\w+)(?:\.py|/)", line.split("  ")[0]):
-            order.append(name)
-        if line.startswith("pidcrl/recipe.py, cli.py"):
-            order.append("cli")
+        for path_name, listed_name in re.findall(r"pidcrl/(\w+)(?:\.py|/)|, (\w+)\.py", line.split("  ")[0]):
+            order.append(path_name or listed_name)
     return order
 
 
