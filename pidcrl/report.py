@@ -191,11 +191,15 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     curriculum goals per window of ``goal_window`` steps follows (:func:`goal_window_table`).
     Returns ``report.md``'s path."""
     runs = {label: find_runs(d) for label, d in groups.items()}
+    refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
+    for label, paths, where in [(k, runs[k], groups[k]) for k in runs] + [(k, refs[k], references[k]) for k in refs]:
+        if not paths:  # before any file: a mistyped path writes none
+            raise ValueError(f"{label!r}: no runs found at {where}; give a run directory (with eval.csv), a folder of "
+                             "run directories (seeds) or a glob of evaluation CSV files")
     goal_lines = goal_window_table(runs, window=goal_window)  # before any file: a bad window writes none
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ours = [c["step"][-1] for paths in runs.values() for c in map(read_csv_columns, paths) if c]
-    refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
     curves = {**runs, **refs}
     plot_success_curves(curves, out / "success.png", title=title, dashed=list(refs),
                         max_step=max(ours) if ours and refs else None)

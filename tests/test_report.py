@@ -137,3 +137,12 @@ def test_report_tabulates_the_curriculum_goals_per_window(tmp_path):
     assert "| A | 75 % / 50 % |" in (tmp_path / "rep2" / "report.md").read_text().splitlines()
     assert main(["report", f"A={tmp_path / 'm'}", "--goal-window", "0", "--out", str(tmp_path / "rep3")]) == 2
     assert not (tmp_path / "rep3").exists()  # nothing written
+
+
+def test_a_label_without_runs_is_refused_before_anything_is_written(tmp_path, capsys):
+    _eval_csv(tmp_path / "m" / "seed0" / "eval.csv", [0, 1])
+    for args in ([f"A={tmp_path / 'm'}", f"B={tmp_path / 'typo'}"],  # a mistyped run directory
+                 [f"A={tmp_path / 'm'}", "--reference", f"ref={tmp_path / 'none_*.csv'}"]):  # a glob matching nothing
+        out = tmp_path / "rep"
+        assert main(["report", *args, "--out", str(out)]) == 2
+        assert "no runs found at" in capsys.readouterr().err and not out.exists()
