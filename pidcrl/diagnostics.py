@@ -151,6 +151,9 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
         CheckpointError: no readable checkpoint.
     """
     run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise CheckpointError(f"{run_dir} is not a run directory (no config.json); give the folder of one PIDCRL "
+                              "seed, for example runs/PointUMaze/pidcrl-average/seed0")
     state = load_run_checkpoint(run_dir)
     cfg = TrainConfig.from_dict(state["config"])
     if cfg.curriculum != "pidcrl":

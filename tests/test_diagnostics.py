@@ -76,7 +76,8 @@ def test_selection_diagnosis_refuses_a_run_without_pidcrl(tmp_path, capsys):
     with pytest.raises(ConfigError, match="holds cut episodes"):
         diagnose_selection(walk)
     assert main(["selection", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
-    assert "no config.json" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "is not a run directory (no config.json)" in err and "--resume" not in err
 
 
 def test_selection_summary_on_hand_made_proposals():
