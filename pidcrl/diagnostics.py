@@ -148,7 +148,7 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
     Raises:
         ConfigError: the run is not a PIDCRL run, its replay buffer holds cut episodes
             (``random_walk_buffer > 0``), or an override is not a ``pidcrl.`` key.
-        CheckpointError: no readable checkpoint.
+        CheckpointError: ``run_dir`` is not a run directory, or holds no readable checkpoint.
     """
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").is_file():

@@ -189,7 +189,8 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     bootstrap interval of its mean steps (:func:`bootstrap_ci`, over the seeds that reach 1.0), and
     each ``(a, b)`` pair of labels in ``compare`` a rank test (:func:`rank_test`); a table of the
     curriculum goals per window of ``goal_window`` steps follows (:func:`goal_window_table`).
-    Returns ``report.md``'s path."""
+    Returns ``report.md``'s path. A label whose path holds no runs, or a bad window, raises
+    ``ValueError`` before any file is written."""
     runs = {label: find_runs(d) for label, d in groups.items()}
     refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
     for label, paths, where in [(k, runs[k], groups[k]) for k in runs] + [(k, refs[k], references[k]) for k in refs]:
