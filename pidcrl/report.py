@@ -193,10 +193,11 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     ``ValueError`` before any file is written."""
     runs = {label: find_runs(d) for label, d in groups.items()}
     refs = {f"{label}": find_runs(d) for label, d in (references or {}).items()}
-    for label, paths, where in [(k, runs[k], groups[k]) for k in runs] + [(k, refs[k], references[k]) for k in refs]:
-        if not paths:  # before any file: a mistyped path writes none
-            raise ValueError(f"{label!r}: no runs found at {where}; give a run directory (with eval.csv), a folder of "
-                             "run directories (seeds) or a glob of evaluation CSV files")
+    for given, found in ((groups, runs), (references or {}, refs)):
+        for label, paths in found.items():
+            if not paths:  # before any file: a mistyped path writes none
+                raise ValueError(f"{label!r}: no runs found at {given[label]}; give a run directory (with eval.csv), "
+                                 "a folder of run directories (seeds) or a glob of evaluation CSV files")
     goal_lines = goal_window_table(runs, window=goal_window)  # before any file: a bad window writes none
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
