@@ -7,10 +7,13 @@ export MUJOCO_GL ?= egl
 
 .PHONY: setup demo test bench clean
 
-# The CPU build of torch is installed first and pinned, so that nothing pulls a CUDA build.
+# The CPU build of torch is installed first and pinned, so that nothing pulls a CUDA build. Where
+# pip finds no CPU wheel of torch 2.13.0 of its own (PyPI's Linux wheel is the CUDA build), name
+# PyTorch's CPU index: make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 

@@ -279,7 +279,7 @@ class RayPool:
         if not ray.is_initialized():
             # Ray starts its workers at nice 15 (to keep the driver responsive): beside any other
             # load (a second sweep, a run started by hand) a job then ran 10-30x slower here
-            # (docs/benchmarks.md section 8). A sweep's workers are its work: nice 0, unless set.
+            # (docs/benchmarks.md section 9). A sweep's workers are its work: nice 0, unless set.
             os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(address=address, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": {"OMP_NUM_THREADS": str(max(1, int(cpus_per_job))),

@@ -4,7 +4,9 @@ Phases (the first positional argument; see ``pidcrl.recipe``): ``pidcrl`` (defau
 the palette phase's model, else the Palette checkpoint shipped with pidcrl), ``pipeline``
 (teacher -> palette -> pidcrl -> report, skipping what exists), ``teacher`` (OUTPACE, recording
 the dataset), ``palette``, ``outpace``, ``none``, the baselines ``hgg``, ``alp_gmm``, ``vds`` and
-``goal_gan``, ``report``. Everything lands under
+``goal_gan``, ``report``, ``trainer`` (the PIDCRL run on torchrl's stock ``SACTrainer`` with
+pidcrl's hooks, ``pidcrl.trainers``), ``sweep`` (methods x seeds over worker processes or Ray).
+Everything lands under
 ``runs/PointNMaze`` (``--out``)::
 
     python recipes/point_nmaze.py                       # PIDCRL (novelty selector), 300k steps, seed 0
@@ -12,7 +14,7 @@ the dataset), ``palette``, ``outpace``, ``none``, the baselines ``hgg``, ``alp_g
     python recipes/point_nmaze.py pipeline --seed 0 1 2
     python recipes/point_nmaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_nmaze.py outpace --seed 0 1 2
-    python recipes/point_nmaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on any RL phase
+    python recipes/point_nmaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on the pidcrl, outpace or none phase
     python recipes/point_nmaze.py none --seed 0 --set agent.hidden=256,256 --set agent.batch_size=256   # compact agent
 """
 

@@ -5,7 +5,8 @@ the palette phase's model, else the Palette checkpoint shipped with pidcrl), ``p
 (teacher -> palette -> pidcrl -> report, skipping what exists), ``teacher`` (OUTPACE, recording
 the dataset), ``palette``, ``outpace``, ``none``, the baselines ``hgg``, ``alp_gmm``, ``vds`` and
 ``goal_gan``, ``report``, ``trainer`` (the PIDCRL run on torchrl's stock ``SACTrainer`` with
-pidcrl's hooks, ``pidcrl.trainers``). Everything lands under
+pidcrl's hooks, ``pidcrl.trainers``), ``sweep`` (methods x seeds over worker processes or Ray).
+Everything lands under
 ``runs/PointUMaze`` (``--out``)::
 
     python recipes/point_umaze.py                       # PIDCRL, 40k steps, seed 0
@@ -13,7 +14,7 @@ pidcrl's hooks, ``pidcrl.trainers``). Everything lands under
     python recipes/point_umaze.py pidcrl --set pidcrl.selector=aim_q --seed 0 1 2
     python recipes/point_umaze.py outpace --seed 0 1 2
     python recipes/point_umaze.py trainer --seed 0 1 2   # the same PIDCRL settings on torchrl's SACTrainer
-    python recipes/point_umaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on any RL phase
+    python recipes/point_umaze.py hgg --seed 0 1 2            # or --set curriculum=hgg on the pidcrl, outpace or none phase
     python recipes/point_umaze.py none --seed 0 --set agent.hidden=256,256 --set agent.batch_size=256  # compact agent
 """
 
@@ -23,7 +24,7 @@ from pidcrl.curricula.pidcrl import PIDCRLConfig
 from pidcrl.palette import PaletteConfig
 from pidcrl.recipe import Recipe, run_recipe
 
-# PIDCRL uses the paper's best goal selector for this maze (averaging on U and N, Q on Spiral); evaluation
+# PIDCRL uses the paper's best goal selector for this maze (averaging here and on N, Q on Spiral); evaluation
 # every 1,000 steps (10 episodes) on every maze, as the reference did, so steps to the first success
 # 1.0 compare with its curves and Table I. An average of candidates that lands in a wall is moved to
 # the nearest free point (pidcrl.project_to_free): measured to help on U and N, docs/results.md.
