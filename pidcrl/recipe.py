@@ -163,6 +163,9 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
             # (a finished run, with its summary, is never replaced without --overwrite)
             restart = (continuing and not resume and (run_dir / "config.json").exists()
                        and not (run_dir / "summary.json").exists())
+            if continuing and not resume and (run_dir / "summary.json").exists():
+                raise ConfigError(f"{run_dir} holds a finished run and no checkpoint to continue it from; choose "
+                                  "another output directory or pass --overwrite to run it again")
             if resume:
                 print(f"resume {run_dir}")
             elif restart:

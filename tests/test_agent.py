@@ -82,8 +82,10 @@ def test_sample_batches_keep_her_ratio_per_batch():
         rb.extend(_episode(10))
     batches = sample_batches(rb, 8, 50)
     assert len(batches) == 8 and all(len(b) == 50 for b in batches)
-    relabelled = [(b["desired_goal"][:, 0] != 9.0).float().mean().item() for b in batches]
-    assert all(0.2 < r < 0.8 for r in relabelled)  # shuffled: no batch is all-relabelled or all-original
+    # the episodes aim at (9, 9); HER's goals are achieved positions, at height 0
+    relabelled = [int((b["desired_goal"][:, 1] != 9.0).sum()) for b in batches]
+    assert sum(relabelled) == 200  # her_ratio of the whole sample
+    assert all(10 < r < 40 for r in relabelled)  # shuffled: no batch is all-relabelled or all-original
 
 
 def _chain_batch(spec, n=256):

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import Compose, RewardSum, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from pidcrl.curricula import (OUTPACE, AgentNetworks, Curriculum, KernelGoalClassifier, NoCurriculum, OutpaceConfig,
@@ -135,6 +136,42 @@ def test_curriculum_goal_transform(num_envs):
     assert td["next", "is_success"][0].all()  # the goal 0.2 from the start is reached
     if num_envs > 1:
         assert not td["next", "is_success"][1].any()
+
+
+def test_curriculum_goal_partial_reset_in_a_compose():
+    """Inside a ``Compose``: a partial reset gives the new goals to the copies it resets and leaves
+    the others theirs (as a collector's ``step_and_maybe_reset`` does after a copy's episode ends)."""
+    env = make_env(U, num_envs=3, seed=0)
+    t = CurriculumGoal(U)
+    env.append_transform(Compose(t, RewardSum()))
+    check_env_specs(env)
+    first, second = torch.tensor([[1.0, 0.0], [8.0, 0.0], [8.0, 8.0]]), torch.tensor([[2.0, 0.0], [4.0, 0.0], [0.0, 8.0]])
+    t.set_goals(first)
+    td = env.rand_step(env.reset())
+    torch.testing.assert_close(td["next", "desired_goal"], first)
+    t.set_goals(second)
+    after = td["next"].clone().set("_reset", torch.tensor([[True], [False], [True]]))
+    goals = env.reset(after)["desired_goal"]
+    torch.testing.assert_close(goals, torch.stack([second[0], first[1], second[2]]))
+
+
+def test_curriculum_goal_on_a_serial_env():
+    """On a ``SerialEnv`` of single envs (batch ``[2, 1]``): one goal per copy, given as ``[2, 2]``,
+    success and reward for each copy's own goal; the random walk after success runs per copy."""
+    env = SerialEnv(2, lambda: make_env("PointUMaze")).append_transform(
+        CurriculumGoal(U, random_walk=1.0, random_walk_every=2, seed=0))
+    t = env.transform
+    check_env_specs(env)
+    goals = torch.tensor([[0.0, 0.2], [8.0, 0.0]])  # the first 0.2 from the start: reached at once
+    t.set_goals(goals, anchors=torch.tensor([[[4.0, 0.0]], [[8.0, 4.0]]]))
+    still = lambda td: td.set("action", torch.zeros(2, 1, 2))  # noqa: E731
+    td = env.rollout(6, still, break_when_any_done=False)
+    torch.testing.assert_close(td["desired_goal"][:, 0, 0], goals)
+    assert td["next", "is_success"][0, 0, 0] and not td["next", "is_success"][1].any()
+    walk = td["next", "desired_goal"][0, 0, 1:]  # copy 0 walks about its anchor (4, 0) after success
+    assert not torch.equal(walk[-1], goals[0]) and ((walk[-1] - torch.tensor([4.0, 0.0])).abs() <= 1.0).all()
+    torch.testing.assert_close(td["next", "desired_goal"][1, 0], goals[1].expand(6, 2))  # copy 1 keeps its goal
+    env.close()
 
 
 def test_recording_round_trip_and_interrupted_write(tmp_path):

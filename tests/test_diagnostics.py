@@ -42,6 +42,7 @@ def q_run(tmp_path_factory):
 def test_selection_diagnosis_replays_the_runs_selector(q_run, tmp_path, capsys):
     d = diagnose_selection(q_run, episodes=3)
     assert d.selector == "q" and d.step == 400 and d.valid.shape == (3, 4) and d.positions.shape[:2] == (3, 100)
+    assert (d.valid.sum(-1) >= 2).any()  # an episode with candidates to rank
     for e in range(3):  # softmax(Q / temperature) over the valid candidates, Q the run's own critic
         v = d.valid[e]
         if v.any():

@@ -107,9 +107,9 @@ def test_u_maze_wall_pixels():
 
 
 def test_geometry_validates_fields():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="height must be a positive int, got 0"):
         PixelGeometry(height=0, width=8, pixel_size=1.0, x_min=0.0, y_max=0.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="pixel_size must be a positive finite float, got -1.0"):
         PixelGeometry(height=8, width=8, pixel_size=-1.0, x_min=0.0, y_max=0.0)
 
 

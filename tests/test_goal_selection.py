@@ -198,7 +198,7 @@ def test_a_new_selector_is_one_class():
         SELECTORS.pop("nearest")
     with pytest.raises(ValueError, match="Did you mean 'aim_q'"):
         make_selector("aim-q")
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="must be a GoalSelection subclass"):
         register_selector("bad", dict)
     assert issubclass(AverageSelection, GoalSelection)
 
@@ -215,6 +215,42 @@ def test_selector_in_compose_and_on_replay_buffer():
     rb.extend(td)
     sample = rb.sample(4)
     torch.testing.assert_close(sample["curriculum_goal"], torch.tensor([[4.5, 0.0]] * 4))
+
+
+def _cold(cls):
+    """Each score selector at temperature 0 (an arg-max) on the fake networks and the U maze."""
+    nets = AgentNetworks(sac_loss=FakeSAC(), aim_loss=FakeAIM())
+    if cls is MazeProgressSelection:
+        return cls(spec="PointUMaze", temperature=0, seed=0)
+    if cls is NoveltySelection:
+        return cls(geometry=GEOMETRY, temperature=0, seed=0)
+    return cls.from_networks(nets, temperature=0, seed=0)
+
+
+@pytest.mark.parametrize("cls", [AIMSelection, QSelection, AIMQSelection, MazeProgressSelection, NoveltySelection])
+def test_score_selectors_in_compose_and_on_replay_buffer(cls):
+    """Every score selector prefers (9, 8) to (8, 1) to (3, 0) to (0.5, 0) for an episode at the
+    start (AIM: farther from the start; Q = g_x; along the U, which runs right along the bottom, up
+    the right side and back left along the top, one cell further each; farther from the heatmap at
+    (0, 0)): it picks (9, 8), or (8, 1) with (9, 8) invalid; the same inside a ``Compose`` and as a
+    transform of a replay buffer, whose stored episodes and heatmaps it reads back."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import Compose
+
+    goals = [[[0.5, 0.0], [3.0, 0.0], [9.0, 8.0], [8.0, 1.0]]] * 3
+    td = candidates(goals, [[True, True, True, True], [True, True, False, True], [True, True, True, True]])
+    td["heatmap"] = heatmap_at([[0.0, 0.0]] * 3)
+    expected = torch.tensor([[9.0, 8.0], [8.0, 1.0], [9.0, 8.0]])
+    out = Compose(_cold(cls))(td.clone())
+    torch.testing.assert_close(out["curriculum_goal"], expected)
+    assert out["selection_probs"].tolist() == [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 1.0, 0.0]]
+    rb = ReplayBuffer(storage=LazyTensorStorage(10), batch_size=5)
+    rb.append_transform(_cold(cls))
+    rb.extend(td)
+    sample = rb.sample()
+    rows = (sample["candidate_valid"].all(-1)).tolist()
+    for goal, full in zip(sample["curriculum_goal"].tolist(), rows):
+        assert goal == ([9.0, 8.0] if full else [8.0, 1.0])
 
 
 def test_selectors_are_exported_from_pidcrl_transforms():

@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.envs import Compose, SerialEnv
+from torchrl.envs import Compose, ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from pidcrl.envs.torchrl_env import make_env
@@ -59,15 +59,26 @@ def test_heatmap_partial_reset_respects_reset_mask():
         torch.testing.assert_close(out["heatmap"][i], draw_heatmap(out["achieved_goal"][i : i + 1], GU))
 
 
-def test_heatmap_in_serial_env():
-    def factory():
-        return make_env("PointNMaze").append_transform(TrajectoryHeatmap(PixelGeometry.from_maze(MAZES["PointNMaze"])))
+def _nmaze_with_heatmap():
+    return make_env("PointNMaze").append_transform(TrajectoryHeatmap(PixelGeometry.from_maze(MAZES["PointNMaze"])))
 
-    env = SerialEnv(2, factory)
-    check_env_specs(env)
-    td = env.rollout(5)
-    assert td["heatmap"].shape == (2, 1, 5, 3, 64, 40)
-    env.close()
+
+@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+def test_heatmap_in_serial_and_parallel_env(batched):
+    """The transform inside each worker's env: every copy draws its own trajectory."""
+    g = PixelGeometry.from_maze(MAZES["PointNMaze"])
+    env = batched(2, _nmaze_with_heatmap)
+    try:
+        check_env_specs(env)
+        env.set_seed(0)
+        td = env.rollout(5)
+        assert td["heatmap"].shape == (2, 1, 5, 3, 64, 40)
+        positions = torch.cat([td["achieved_goal"][:, :, :1], td["next", "achieved_goal"]], 2)  # [2, 1, 6, 2]
+        for i in range(2):
+            torch.testing.assert_close(td["next", "heatmap"][i, :, 4], draw_heatmap(positions[i], g))
+        assert not torch.equal(td["next", "heatmap"][0], td["next", "heatmap"][1])  # two trajectories
+    finally:
+        env.close()
 
 
 def test_chain_on_env_recovers_the_desired_goal(maze):
@@ -86,6 +97,10 @@ def test_chain_on_env_recovers_the_desired_goal(maze):
 def test_chain_in_serial_env():
     env = SerialEnv(2, lambda: make_env("PointUMaze").append_transform(full_chain(U, GU, k=2)))
     check_env_specs(env)
+    td = env.rollout(3)
+    assert td["next", "candidate_valid"].all()  # in each copy, the goal drawn in its images is recovered
+    err = (td["next", "candidate_goals"] - td["next", "desired_goal"].unsqueeze(-2)).norm(dim=-1)
+    assert err.max() <= GU.pixel_size / 2
     env.close()
 
 
@@ -104,6 +119,8 @@ def test_env_must_reset_first_and_call_errors():
     t = TrajectoryHeatmap(GU)
     with pytest.raises(RuntimeError, match="reset"):
         t._step(TensorDict({}, [1]), TensorDict({"achieved_goal": torch.zeros(1, 2)}, [1]))
+    with pytest.raises(RuntimeError, match="stateful on an env"):
+        t._call(TensorDict({"achieved_goal": torch.zeros(1, 2)}, [1]))
     with pytest.raises(TypeError, match="PixelGeometry"):
         TrajectoryHeatmap(U)
 
@@ -161,6 +178,8 @@ def test_path_mask_and_marker_recovery_direct_calls():
     gen = TensorDict({"generated": imgs[:, None].expand(2, 4, 3, 64, 64)}, [2])
     out = MarkerRecovery(GU, U, in_key="generated", out_keys=("g", "v", "s"))(gen)
     assert out["g"].shape == (2, 4, 2) and out["v"].all() and (out["s"] == MarkerStatus.OK).all()
+    drawn = torch.tensor([[8.0, 8.0], [0.0, 0.0]])[:, None].expand(2, 4, 2)
+    assert (out["g"] - drawn).abs().max() <= GU.pixel_size / 2  # each image's own marker
     with pytest.raises(ValueError, match="out_keys"):
         MarkerRecovery(GU, U, out_keys=("a", "b"))
     with pytest.raises(ValueError, match="random_fraction"):

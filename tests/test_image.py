@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from pidcrl.geometry import PixelGeometry
@@ -96,7 +96,7 @@ def test_heatmap_footprint_is_a_disc_of_that_diameter():
     d = (centres - GU.pixel_centers()[r, c]).norm(dim=-1)
     assert d.max() <= 0.5 + 1e-6 and drawn.sum() > 9
     assert disc_kernel(0.0).sum() == 1
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="footprint radius must be finite and >= 0"):
         draw_heatmap(torch.zeros(3, 2), GU, footprint=-1.0)
 
 
@@ -193,8 +193,7 @@ def test_marker_round_trip_hypothesis(maze, u, v):
     g = PixelGeometry.from_maze(spec)
     lo, hi = np.array(spec.goal_low), np.array(spec.goal_high)
     goal = lo + np.array([u, v]) * (hi - lo)
-    if not spec.is_free(goal[None])[0]:
-        return
+    assume(spec.is_free(goal[None])[0])  # a goal in a wall is refused elsewhere (test_recovery_reasons)
     goal_t = torch.tensor(goal, dtype=torch.float32)
     rec, _, status = recover_markers(draw_goal(torch.ones(3, *g.shape), goal_t, g), g, spec)
     assert status.ndim == 0 and int(status) not in (MarkerStatus.NO_MARKER, MarkerStatus.SEVERAL_MARKERS)

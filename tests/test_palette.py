@@ -63,7 +63,7 @@ def test_trailing_timesteps_start_at_T_minus_one():
     assert ddim_timesteps(1000, 4) == [999, 749, 499, 249]
     assert ddim_timesteps(1000, 1) == [999]
     assert ddim_timesteps(10, 10) == list(range(9, -1, -1))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"sampling steps must be in \[1, 1000\], got 0"):
         ddim_timesteps(1000, 0)
 
 
@@ -503,6 +503,7 @@ def test_bf16_sampling_runs_and_keeps_known_pixels():
     m = out["masks"][0].expand(3, 3, *palette.geometry.shape)
     assert torch.equal(out["images"][0][~m], heat.expand(3, -1, -1, -1)[~m])
     assert set(out["status"].flatten().tolist()) <= {int(s) for s in MarkerStatus}
+    assert torch.equal(out["valid"], out["status"] == MarkerStatus.OK) and torch.isfinite(out["goals"][out["valid"]]).all()
 
 
 def test_eval_metrics_say_where_the_candidates_and_the_teacher_goals_lie(tmp_path):

@@ -129,6 +129,53 @@ def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
     assert cur.calls == 1
 
 
+def _known_candidates(cur, monkeypatch):
+    """Replaces the (untrained) model's candidates with four known ones, the last invalid: the
+    untrained model rarely yields more than one valid candidate, which no selector has to rank."""
+    propose = cur.inpainting.palette.propose
+    known = torch.tensor([[4.0, 0.0], [8.0, 2.0], [8.0, 8.0], [0.0, 8.0]])  # (0, 8): the final goal, invalid
+
+    def four_known(*args, **kwargs):
+        out = propose(*args, **kwargs)
+        out["goals"] = known.expand_as(out["goals"]).clone()
+        out["valid"] = torch.tensor([True, True, True, False]).expand_as(out["valid"]).clone()
+        return out
+
+    monkeypatch.setattr(cur.inpainting.palette, "propose", four_known)
+    return known
+
+
+@pytest.mark.parametrize("selector", ["average", "aim", "q", "aim_q", "progress", "novelty"])
+def test_every_selector_ranks_several_valid_candidates_by_its_rule(checkpoint, selector, monkeypatch):
+    """With three valid candidates and an invalid one at the final goal: averaging gives their mean;
+    the maze-progress oracle and novelty (farthest from where the episode went, near the start)
+    pick (8, 8); at temperature 0 every score selector puts probability 1 on one valid candidate and
+    returns it; at temperature 1 its probabilities are a distribution over the valid ones that
+    depends on the candidate (the networks' scores differ between goals)."""
+    env, agent, nets = agent_networks()
+    episodes = env.rollout(30, agent.actor)
+    cold = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=4, selector=selector, temperature=0.0), seed=0)
+    known = _known_candidates(cold, monkeypatch)
+    td = cold.propose(episodes, nets)
+    goals = td["curriculum_goal"]
+    assert td["candidate_valid"].sum() == 6
+    if selector == "average":
+        torch.testing.assert_close(goals, known[:3].mean(0).expand(2, 2))
+        return
+    probs = td["selection_probs"]
+    assert torch.equal(probs.sum(-1), torch.ones(2)) and torch.equal(probs.amax(-1), torch.ones(2))
+    assert (probs[:, 3] == 0).all()
+    torch.testing.assert_close(goals, known[probs.argmax(-1)])
+    if selector in ("progress", "novelty"):
+        torch.testing.assert_close(goals, torch.tensor([[8.0, 8.0]] * 2))
+    warm = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=4, selector=selector, temperature=1.0), seed=0)
+    _known_candidates(warm, monkeypatch)
+    probs = warm.propose(episodes, nets)["selection_probs"]
+    torch.testing.assert_close(probs.sum(-1), torch.ones(2))
+    assert (probs[:, 3] == 0).all() and (probs[:, :3] > 0).all()
+    assert (probs[:, :3].amax(-1) - probs[:, :3].amin(-1) > 1e-6).all()
+
+
 @pytest.mark.parametrize("selector", ["average", "aim_q"])
 def test_pidcrl_without_a_valid_candidate_keeps_the_episodes_curriculum_goal(checkpoint, selector, monkeypatch):
     """No valid candidate: the next goal is the finished episode's curriculum goal (its first

@@ -107,10 +107,15 @@ def test_vector_env_partial_reset_and_truncation():
 
 
 def test_seeding_is_deterministic():
-    a, b = PointMazeVectorEnv("PointNMaze", num_envs=4), PointMazeVectorEnv("PointNMaze", num_envs=4)
+    a, b, c = (PointMazeVectorEnv("PointNMaze", num_envs=4) for _ in range(3))
     oa, _ = a.reset(seed=3)
     ob, _ = b.reset(seed=3)
+    oc, _ = c.reset(seed=4)
     np.testing.assert_array_equal(oa["observation"], ob["observation"])
+    assert not np.array_equal(oa["observation"], oc["observation"])  # the seed is used
+    for action in np.random.default_rng(0).uniform(-1, 1, (5, 4, 2)).astype(np.float32):
+        oa, ob = a.step(action)[0], b.step(action)[0]
+        np.testing.assert_array_equal(oa["observation"], ob["observation"])
 
 
 def test_render_top_down_keeps_aspect():

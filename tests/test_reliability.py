@@ -285,15 +285,17 @@ def test_bad_checkpoints_and_datasets_are_refused(tmp_path):
     spec = get_maze("PointUMaze")
     other = _palette_checkpoint(tmp_path, "PointNMaze")
     before = snapshot(tmp_path)
-    with pytest.raises(PaletteCheckpointError, match="PointNMaze"):
+    with pytest.raises(PaletteCheckpointError, match="trained on PointNMaze, not on PointUMaze.*pidcrl palette train"):
         load_palette(other, spec=spec)
-    with pytest.raises(PaletteCheckpointError, match="does not exist|not found|missing"):
+    with pytest.raises(PaletteCheckpointError, match="missing.pt does not exist; check the path or train first"):
         load_palette(tmp_path / "missing.pt", spec=spec)
+    assert snapshot(tmp_path) == before
     torn = tmp_path / "torn.pt"
     torn.write_bytes(other.read_bytes()[:500])
     before = snapshot(tmp_path)
-    with pytest.raises(PaletteCheckpointError, match="truncated|unreadable"):
+    with pytest.raises(PaletteCheckpointError, match="torn.pt is unreadable.*probably truncated: use an earlier checkpoint"):
         load_palette(torn, spec=spec)
+    assert snapshot(tmp_path) == before
     TrajectoryRecorder(tmp_path / "d", maze="PointUMaze", seed=0, horizon=5).close()
     meta = tmp_path / "d" / "meta.json"
     meta.write_text(meta.read_text().replace('"schema_version": 1', '"schema_version": 99'))
@@ -303,7 +305,7 @@ def test_bad_checkpoints_and_datasets_are_refused(tmp_path):
     assert snapshot(tmp_path) == before
 
 
-def test_recipe_resume_continues_an_interrupted_run(tmp_path):
+def test_recipe_resume_continues_an_interrupted_run(tmp_path, capsys):
     sys.path.insert(0, str(ROOT / "recipes"))
     import point_umaze
     from pidcrl.recipe import run_recipe
@@ -320,6 +322,7 @@ def test_recipe_resume_continues_an_interrupted_run(tmp_path):
     (run / "summary.json").unlink()
     with pytest.raises(SystemExit):  # a plain second call refuses
         run_recipe(point_umaze.RECIPE, argv)
+    assert "already holds a run; choose another output directory, pass --resume" in capsys.readouterr().err
     run_recipe(point_umaze.RECIPE, argv + ["--resume"])
     assert curves_without_dataset(run) == reference
     assert json.loads((run / "summary.json").read_text())["steps"] == 600
@@ -333,6 +336,8 @@ def test_recipe_resume_continues_an_interrupted_run(tmp_path):
         (run / name).unlink()
     with pytest.raises(SystemExit):
         run_recipe(point_umaze.RECIPE, argv + ["--resume"])
+    assert "holds a finished run and no checkpoint to continue it from" in capsys.readouterr().err
+    assert curves_without_dataset(run) == reference
 
 
 def curves_without_dataset(run: Path) -> dict:

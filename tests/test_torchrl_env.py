@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import SerialEnv
@@ -37,3 +38,10 @@ def test_goal_reset_through_torchrl_and_eval_termination():
     base = env.base_env
     base.reset(options={"goal": (0.3, 0.0)})  # gymnasium options reach the vector env
     assert base._env.sim.goal.tolist() == [[0.3, 0.0]]
+    still = np.zeros((1, 2), dtype=np.float32)
+    _, reward, terminated, truncated, _ = base._env.step(still)  # the goal is 0.3 away: reached at once
+    assert reward.tolist() == [1.0] and terminated.tolist() == [True] and truncated.tolist() == [False]
+    going_on = make_env("PointUMaze", num_envs=1, continuing_task=True, seed=0).base_env._env
+    going_on.reset(options={"goal": (0.3, 0.0)})
+    _, reward, terminated, _, _ = going_on.step(still)  # a continuing task rewards success, does not end
+    assert reward.tolist() == [1.0] and terminated.tolist() == [False]

@@ -111,7 +111,7 @@ def recipe_argv(phase, root, *extra):
     return argv + list(extra)
 
 
-def test_recipe_pipeline_end_to_end(tmp_path):
+def test_recipe_pipeline_end_to_end(tmp_path, capsys):
     sys.path.insert(0, str(Path(__file__).parents[1] / "recipes"))
     import point_umaze
 
@@ -142,6 +142,7 @@ def test_recipe_pipeline_end_to_end(tmp_path):
     assert json.loads((root / "none" / "seed1" / "config.json").read_text())["curriculum"] == "none"
     with pytest.raises(SystemExit):
         run_recipe(point_umaze.RECIPE, recipe_argv("none", root, "--seed", "1"))
+    assert "already holds a run" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", ["point_nmaze", "point_spiralmaze"])

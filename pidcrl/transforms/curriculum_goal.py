@@ -59,7 +59,8 @@ class CurriculumGoal(Transform):
         self._walk_steps: torch.Tensor | None = None  # per copy: steps since success, -1 before it
 
     def set_goals(self, goals: torch.Tensor, anchors: torch.Tensor | None = None) -> None:
-        """Goals ``[2]`` or ``[num_envs, 2]`` for the next episodes, and optionally the points
+        """Goals ``[2]`` or ``[num_envs, 2]`` (one per env copy, in the order of the env's batch,
+        a ``SerialEnv``'s ``[n, 1]`` included) for the next episodes, and optionally the points
         ``[num_envs, n, 2]`` (NaN rows ignored) their random walks after success centre on."""
         self.goals = torch.as_tensor(goals, dtype=torch.float32).clone()
         self.anchors = None if anchors is None else torch.as_tensor(anchors, dtype=torch.float32).clone()
@@ -75,7 +76,10 @@ class CurriculumGoal(Transform):
         self.generator.set_state(state["generator"])
 
     def _goals_for(self, like: torch.Tensor) -> torch.Tensor:
-        return self.goals.to(like.device).expand_as(like).clone()
+        goals = self.goals.to(like.device)
+        if goals.dim() > 1 and goals.numel() == like.numel():  # [num_envs, 2] for a batch such as [2, 1]
+            goals = goals.reshape(like.shape)
+        return goals.expand_as(like).clone()
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         current = tensordict_reset.get(self.goal_key)
@@ -122,7 +126,10 @@ class CurriculumGoal(Transform):
         """The anchor nearest each copy's position (the position itself without anchors)."""
         if self.anchors is None:
             return achieved
-        anchors = self.anchors.expand(*achieved.shape[:-1], *self.anchors.shape[-2:])
+        anchors = self.anchors
+        if anchors.dim() > 2 and anchors.shape[:-2].numel() == achieved.shape[:-1].numel():
+            anchors = anchors.reshape(*achieved.shape[:-1], *anchors.shape[-2:])
+        anchors = anchors.expand(*achieved.shape[:-1], *anchors.shape[-2:])
         dist = (anchors - achieved[..., None, :]).norm(dim=-1).nan_to_num(float("inf"))  # [..., n]
         nearest = anchors.gather(-2, dist.argmin(-1)[..., None, None].expand(*dist.shape[:-1], 1, 2))[..., 0, :]
         return torch.where(torch.isfinite(dist).any(-1)[..., None], nearest, achieved)
