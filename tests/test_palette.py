@@ -247,7 +247,7 @@ def test_ddpm_with_every_step_is_the_full_chain_and_respaced_ddpm_returns_x0_giv
 
 
 def test_ddim_matches_diffusers_scheduler():
-    diffusers = pytest.importorskip("diffusers")  # dev-only extra: pip install -e '.[dev]'
+    diffusers = pytest.importorskip("diffusers")  # in the test extra (pip install -e '.[test]')
     s = NoiseSchedule()
     sched = diffusers.DDIMScheduler(num_train_timesteps=1000, beta_start=1e-4, beta_end=0.02, beta_schedule="linear",
                                     clip_sample=False, timestep_spacing="trailing", set_alpha_to_one=True)
