@@ -129,19 +129,26 @@ def test_pidcrl_proposes_goals_with_every_selector(checkpoint, selector):
     assert cur.calls == 1
 
 
-def _known_candidates(cur, monkeypatch):
-    """Replaces the (untrained) model's candidates with four known ones, the last invalid: the
-    untrained model rarely yields more than one valid candidate, which no selector has to rank."""
+def _replace_candidates(cur, monkeypatch, *, valid, goals=None):
+    """Makes ``cur``'s Palette return these candidates (each episode the same ``goals`` ``[k, 2]``,
+    else the model's own) with this validity ``[k]``, in place of what the untrained model draws."""
     propose = cur.inpainting.palette.propose
-    known = torch.tensor([[4.0, 0.0], [8.0, 2.0], [8.0, 8.0], [0.0, 8.0]])  # (0, 8): the final goal, invalid
 
-    def four_known(*args, **kwargs):
+    def replaced(*args, **kwargs):
         out = propose(*args, **kwargs)
-        out["goals"] = known.expand_as(out["goals"]).clone()
-        out["valid"] = torch.tensor([True, True, True, False]).expand_as(out["valid"]).clone()
+        if goals is not None:
+            out["goals"] = torch.as_tensor(goals).expand_as(out["goals"]).clone()
+        out["valid"] = torch.as_tensor(valid).expand_as(out["valid"]).clone()
         return out
 
-    monkeypatch.setattr(cur.inpainting.palette, "propose", four_known)
+    monkeypatch.setattr(cur.inpainting.palette, "propose", replaced)
+
+
+def _known_candidates(cur, monkeypatch):
+    """Four known candidates, the last invalid: the untrained model rarely yields more than one
+    valid candidate, which no selector has to rank."""
+    known = torch.tensor([[4.0, 0.0], [8.0, 2.0], [8.0, 8.0], [0.0, 8.0]])  # (0, 8): the final goal, invalid
+    _replace_candidates(cur, monkeypatch, goals=known, valid=[True, True, True, False])
     return known
 
 
@@ -182,14 +189,7 @@ def test_pidcrl_without_a_valid_candidate_keeps_the_episodes_curriculum_goal(che
     step's, not a random-walk goal it got after success), and each such episode is counted."""
     env, agent, nets = agent_networks()
     cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=3, selector=selector), seed=0)
-    propose = cur.inpainting.palette.propose
-
-    def nothing_valid(*args, **kwargs):
-        out = propose(*args, **kwargs)
-        out["valid"] = torch.zeros_like(out["valid"])
-        return out
-
-    monkeypatch.setattr(cur.inpainting.palette, "propose", nothing_valid)
+    _replace_candidates(cur, monkeypatch, valid=[False] * 3)
     episodes = env.rollout(10, agent.actor)
     first, walk = torch.tensor([[1.0, 2.0], [6.0, 0.5]]), torch.tensor([[7.0, 7.0], [3.0, 9.0]])
     goals = torch.cat([first[:, None].expand(2, 4, 2), walk[:, None].expand(2, 6, 2)], 1)  # changes at step 4
@@ -203,15 +203,8 @@ def test_pidcrl_without_a_valid_candidate_keeps_the_episodes_curriculum_goal(che
 def test_pidcrl_project_to_free_moves_an_average_out_of_the_wall(checkpoint, project, monkeypatch):
     env, agent, nets = agent_networks()
     cur = PIDCRL(U, PIDCRLConfig(checkpoint=str(checkpoint), k=2, selector="average", project_to_free=project), seed=0)
-    propose = cur.inpainting.palette.propose
-
-    def one_in_each_corridor(*args, **kwargs):  # their mean (2, 3.5) is inside the U's wall
-        out = propose(*args, **kwargs)
-        out["goals"] = torch.tensor([[2.0, 0.5], [2.0, 6.5]]).expand_as(out["goals"]).clone()
-        out["valid"] = torch.ones_like(out["valid"])
-        return out
-
-    monkeypatch.setattr(cur.inpainting.palette, "propose", one_in_each_corridor)
+    # one candidate in each corridor: their mean (2, 3.5) is inside the U's wall
+    _replace_candidates(cur, monkeypatch, goals=[[2.0, 0.5], [2.0, 6.5]], valid=[True, True])
     goals = cur.next_goals(env.rollout(5, agent.actor), nets)
     torch.testing.assert_close(goals, torch.tensor([[2.0, 1.6 if project else 3.5]] * 2))
     PIDCRLConfig(selector="aim", project_to_free=True).validate()  # the others ignore it (see below)
