@@ -159,13 +159,12 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
         else:
             continuing = (args.resume or skip_existing) and not args.overwrite
             resume = continuing and has_checkpoint(run_dir)
-            # a run that died before its first checkpoint has nothing to continue: start it again
-            # (a finished run, with its summary, is never replaced without --overwrite)
-            restart = (continuing and not resume and (run_dir / "config.json").exists()
-                       and not (run_dir / "summary.json").exists())
+            # a finished run, with its summary, is never replaced without --overwrite; a run that
+            # died before its first checkpoint has nothing to continue: start it again
             if continuing and not resume and (run_dir / "summary.json").exists():
                 raise ConfigError(f"{run_dir} holds a finished run and no checkpoint to continue it from; choose "
                                   "another output directory or pass --overwrite to run it again")
+            restart = continuing and not resume and (run_dir / "config.json").exists()
             if resume:
                 print(f"resume {run_dir}")
             elif restart:
