@@ -7,7 +7,7 @@ import os
 import platform
 from pathlib import Path
 
-__all__ = ["cpu_model", "cpu_has_bf16", "describe", "machine_record", "resolve_device", "check_device",
+__all__ = ["cpu_model", "cpu_has_bf16", "code_commit", "describe", "machine_record", "resolve_device", "check_device",
            "bf16_native", "autocast_bf16"]
 
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -38,27 +38,40 @@ def cpu_has_bf16() -> bool:
 
 
 @functools.cache
-def _code_commit() -> str | None:
-    """The git commit of the checkout pidcrl is imported from, ``None`` outside a git checkout."""
+def code_commit() -> dict:
+    """The code pidcrl runs: ``{"pidcrl_commit": ..., "pidcrl_modified": ...}``, the git commit of
+    the checkout pidcrl is imported from and whether its ``pidcrl/`` or ``recipes/`` differ from
+    that commit (both ``None`` outside a git checkout).
+
+    The first call fixes the answer for the process: :func:`pidcrl.train.train` calls it when a
+    run starts, so a run records the commit of the code it loaded, not that of a checkout that
+    moved on while it trained.
+    """
     import subprocess
 
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent,
+                                 capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD") or None
+    if commit is None:
+        return {"pidcrl_commit": None, "pidcrl_modified": None}
+    changes = git("status", "--porcelain", "--untracked-files=no", "--", ":/pidcrl", ":/recipes")
+    return {"pidcrl_commit": commit, "pidcrl_modified": None if changes is None else bool(changes)}
 
 
 def machine_record() -> dict:
     """Where a result was measured, for the files that keep it (a run's ``summary.json``): CPU
-    model, cores, whether bf16 is native, the torch version and pidcrl's git commit (``None``
-    outside a checkout)."""
+    model, cores, whether bf16 is native, the torch version and the code (:func:`code_commit`:
+    pidcrl's git commit and whether its code was modified, ``None`` outside a checkout)."""
     import torch
 
     return {"cpu": cpu_model(), "cores": os.cpu_count(), "bf16_native": cpu_has_bf16(),
-            "torch": torch.__version__, "pidcrl_commit": _code_commit()}
+            "torch": torch.__version__, **code_commit()}
 
 
 def check_device(name: str, key: str = "device") -> None:

@@ -28,7 +28,7 @@ from pidcrl.curricula import AgentNetworks, Curriculum, episode_outcomes, episod
 from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import evaluate
-from pidcrl.hardware import resolve_device
+from pidcrl.hardware import code_commit, resolve_device
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, append_rows, check_run_dir, curriculum_rows,
                               eval_row, finish_run, has_checkpoint, load_run_checkpoint, prepare_run_dir, save_run,
@@ -123,6 +123,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         TrainingDivergedError: a non-finite loss or Q-value (the last checkpoint is kept).
     """
     cfg.validate()
+    code = code_commit()  # the code this process loaded, before a checkout can move on
     run_dir = Path(run_dir)
     if resume:
         state = load_run_checkpoint(run_dir, cfg)
@@ -172,6 +173,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         # exactly where the checkpointed run left them
         parts.load_state_dict(state)
         counters.update(state["counters"])
+    # each stretch of the run, resumed or not, and the code that trained it
+    counters["code"] = [*counters.get("code", []), {"from_step": collected, **code}]
     next_ckpt = (collected // cfg.checkpoint_every + 1) * cfg.checkpoint_every if cfg.checkpoint_every else None
 
     saved_step = collected if state else -1
@@ -277,7 +280,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         "stopped": solved_reason(cfg.stop_after_solved) if solved() else "step budget",
         "curriculum_time_s": round(counters["curriculum_time"], 3),
         "eval_time_s": round(counters.get("eval_time", 0.0), 3),
-        "overlap_curriculum": cfg.overlap_curriculum}, curriculum=curriculum)
+        "overlap_curriculum": cfg.overlap_curriculum, "code": counters["code"]}, curriculum=curriculum)
     return eval_path
 
 

@@ -21,6 +21,7 @@ from pidcrl.cli import main
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.dataset import DatasetError, TrajectoryRecorder, load_trajectories
 from pidcrl.envs.point_maze import PointMazeEnv
+from pidcrl.hardware import code_commit
 from pidcrl.mazes import get_maze
 from pidcrl.palette.model import PaletteCheckpointError, PaletteConfig, load_palette
 from pidcrl.train import TrainingDivergedError, load_run_checkpoint, train
@@ -104,6 +105,24 @@ def test_resume_extends_a_finished_run_like_one_long_run(tmp_path, classifier):
     train(run_config(*extra), tmp_path / "short", resume=True, progress=False)
     train(run_config(*extra), tmp_path / "long", progress=False)
     assert curves(tmp_path / "short") == curves(tmp_path / "long")
+    # the summary names the code of each stretch of the run, taken when the stretch started
+    summary = json.loads((tmp_path / "short" / "summary.json").read_text())
+    loaded = code_commit()
+    assert summary["code"] == [{"from_step": 0, **loaded}, {"from_step": 600, **loaded}]
+    assert {k: summary["finished_on"][k] for k in loaded} == loaded
+
+
+def test_code_commit_names_the_checkout_pidcrl_is_imported_from():
+    import pidcrl
+
+    package = Path(pidcrl.__file__).resolve().parent
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package, capture_output=True, text=True)
+    if head.returncode != 0:
+        assert code_commit() == {"pidcrl_commit": None, "pidcrl_modified": None}
+        return
+    changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/pidcrl", ":/recipes"],
+                             cwd=package, capture_output=True, text=True, check=True).stdout.strip()
+    assert code_commit() == {"pidcrl_commit": head.stdout.strip(), "pidcrl_modified": bool(changes)}
 
 
 def test_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):

@@ -16,6 +16,7 @@ from pidcrl.cli import main
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 from pidcrl.envs.torchrl_env import make_env
 from pidcrl.evaluation import episode_success, evaluate
+from pidcrl.hardware import code_commit
 from pidcrl.mazes import get_maze
 from pidcrl.recipe import run_recipe
 from pidcrl.run_state import EVAL_COLUMNS
@@ -160,6 +161,7 @@ def test_trainer_phase_writes_a_run_that_pidcrl_report_reads(tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["trainer"] == "torchrl.trainers.algorithms.SACTrainer" and summary["steps"] == 400
     assert summary["curriculum_stats"]["calls"] == 2 and summary["stopped"] == "step budget"
+    assert summary["code"] == [{"from_step": 0, **code_commit()}]
     assert json.loads((run / "config.json").read_text())["agent"]["update"] == "plain"
     assert (run / "curriculum.png").exists() and (run / "logs" / "scalars" / "eval" / "success_rate.csv").exists()
     assert main(["report", f"trainer={root / 'trainer-pidcrl-average'}", "--out", str(tmp_path / "rep")]) == 0

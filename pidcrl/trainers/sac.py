@@ -49,6 +49,7 @@ from pidcrl.agent import make_aim, make_her_replay_buffer, make_sac_agent
 from pidcrl.batches import STORED_KEYS
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.curricula import make_curriculum
+from pidcrl.hardware import code_commit
 from pidcrl.mazes import get_maze
 from pidcrl.run_state import check_run_dir, finish_run, prepare_run_dir
 from pidcrl.train import make_curriculum_goal, make_run_collector, make_run_envs, seed_run
@@ -153,6 +154,7 @@ def train_with_sac_trainer(cfg: TrainConfig, run_dir: str | Path, *, overwrite: 
         ConfigError: for a bad config, a setting only pidcrl's loop has, or a ``run_dir`` that
             holds another run (without ``overwrite``).
     """
+    code = code_commit()  # the code this process loaded, before a checkout can move on
     run_dir = Path(run_dir)
     cfg = sac_trainer_config(cfg)
     check_run_dir(run_dir, overwrite=overwrite, resumable=False)
@@ -166,5 +168,6 @@ def train_with_sac_trainer(cfg: TrainConfig, run_dir: str | Path, *, overwrite: 
         "stopped": run.evaluation.stopped or "step budget",
         "curriculum_time_s": round(run.curriculum.time_s, 3), "eval_time_s": round(run.evaluation.time_s, 3),
         "overlap_curriculum": False, "trainer": "torchrl.trainers.algorithms.SACTrainer",
-        "target_tau_per_step": cfg.agent.tau / cfg.agent.actor_update_every}, curriculum=run.curriculum.curriculum)
+        "target_tau_per_step": cfg.agent.tau / cfg.agent.actor_update_every,
+        "code": [{"from_step": 0, **code}]}, curriculum=run.curriculum.curriculum)
     return run_dir / "eval.csv"
