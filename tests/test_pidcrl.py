@@ -58,6 +58,39 @@ def test_score_selector_on_env_with_check_env_specs(checkpoint, selector):
     assert probs.shape == (2, 3, 3) and torch.all(probs[~td["next", "candidate_valid"]] == 0)
 
 
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_aim_selector_on_env_with_check_env_specs(checkpoint, num_envs, monkeypatch):
+    """The AIM selector reads its start from any key: on an env, the agent's position
+    (``achieved_goal``), so each step ranks the candidates by AIM's distance from where the agent is.
+    The Q selectors read a whole episode (``observation`` and ``action`` over ``[T]``), which an
+    env step does not hold; they are tested in a ``Compose`` and on a replay buffer."""
+    from pidcrl.transforms.goal_selection import AIMSelection, _aim_scores
+
+    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
+    inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
+    known = torch.tensor([[4.0, 0.0], [8.0, 8.0], [0.0, 8.0]])  # the untrained model's are rarely valid
+    propose = inpaint.palette.propose
+
+    def replaced(*args, **kwargs):
+        out = propose(*args, **kwargs)
+        out["goals"], out["valid"] = known.expand_as(out["goals"]).clone(), torch.tensor([True, True, False]).expand_as(
+            out["valid"]).clone()
+        return out
+
+    monkeypatch.setattr(inpaint.palette, "propose", replaced)
+    sel = AIMSelection(aim_loss, start_key="achieved_goal", temperature=0.0, seed=0)
+    env = make_env(U, num_envs=num_envs, seed=0).append_transform(
+        Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, sel))
+    check_env_specs(env)
+    nxt = env.rollout(3)["next"]
+    probs = nxt["selection_probs"].reshape(-1, 3)
+    assert probs.shape == (num_envs * 3, 3) and torch.all(probs[:, 2] == 0) and torch.all(probs.amax(-1) == 1)
+    # at temperature 0: of the two valid candidates, the one AIM puts farther from the agent
+    far = -_aim_scores(aim_loss, nxt["achieved_goal"].reshape(-1, 2), known[:2].expand(num_envs * 3, 2, 2))
+    torch.testing.assert_close(nxt["curriculum_goal"].reshape(-1, 2), known[far.argmax(-1)])
+    assert not nxt["selection_fallback"].any()
+
+
 def test_inpainting_in_serial_env(checkpoint):
     env = SerialEnv(2, lambda: make_env("PointUMaze").append_transform(chain(checkpoint, k=2)))
     check_env_specs(env)
