@@ -276,7 +276,8 @@ class RayPool:
             raise ConfigError("the Ray executor needs Ray: pip install 'pidcrl[ray]' (or run without --ray to use "
                               "the local pool)") from None
         self.ray = ray
-        if not ray.is_initialized():
+        self._started = not ray.is_initialized()  # a Ray this pool starts, it stops (shutdown)
+        if self._started:
             # Ray starts its workers at nice 15 (to keep the driver responsive): beside any other
             # load (a second sweep, a run started by hand) a job then ran 10-30x slower here
             # (docs/benchmarks.md section 9). A sweep's workers are its work: nice 0, unless set.
@@ -299,7 +300,10 @@ class RayPool:
         return False
 
     def shutdown(self) -> None:
-        pass
+        # the Ray this pool initialised: a local one stops with its workers, a cluster is only
+        # disconnected from; a Ray the caller had initialised is left as it was
+        if self._started and self.ray.is_initialized():
+            self.ray.shutdown()
 
 
 def run_sweep(jobs: Iterable[SweepJob], *, executor: LocalPool | RayPool | None = None, report: bool = True,

@@ -161,8 +161,11 @@ def test_ray_runs_the_same_jobs(tmp_path):
 
     jobs = make_sweep_jobs(mazes=["PointUMaze"], methods=METHODS, seeds=[0], out=tmp_path / "ray",
                            overrides=["total_steps=300", *TINY])
+    import ray
+
     result = run_sweep(jobs, executor=RayPool(), progress=False)
     assert sorted(result.ran) == sorted(j.name for j in jobs) and not result.failed
+    assert not ray.is_initialized()  # the Ray the pool started has stopped with the sweep
     for job in jobs:
         assert curve(job.run_dir) == uninterrupted(job, tmp_path / "direct")
 
