@@ -145,6 +145,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                           help="width of the curriculum-goal table's step windows (default: the narrowest of "
                           "1k, 2k, 5k, 10k, ... that covers the longest run in at most 8 windows)")
 
+    p_status = sub.add_parser("status", help="where the run directories under some folders stand: steps, "
+                              "checkpoint, finished or not, first success",
+                              description="One row per run directory (a folder with config.json and eval.csv) "
+                              "at or under each DIR, then the command that continues each resumable run.")
+    p_status.add_argument("dirs", nargs="*", type=Path, default=[Path("runs")], metavar="DIR",
+                          help="run directories or folders of them (default: runs)")
+
     p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
                                "between the results markers of its document",
                                description="For each comparison of the manifest, `pidcrl report` into its folder; "
@@ -235,6 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             for path in write_results(args.manifest, markdown=args.markdown):
                 shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
                 print(f"wrote {shown}" + (" and its figures" if path.name == "report.md" else ""))
+        elif args.command == "status":
+            from pidcrl.status import find_run_dirs, run_status, status_table
+
+            print(status_table([run_status(d) for d in find_run_dirs(args.dirs)], relative_to=Path.cwd()), end="")
         elif args.command == "sweep":
             return _sweep(args)
         elif args.command == "selection":
