@@ -60,7 +60,10 @@ def code_commit() -> dict:
     commit = git("rev-parse", "HEAD") or None
     if commit is None:
         return {"pidcrl_commit": None, "pidcrl_modified": None}
-    changes = git("status", "--porcelain", "--untracked-files=no", "--", ":/pidcrl", ":/recipes")
+    # --no-optional-locks: no index refresh, so a git command of the user's at the same moment
+    # never meets this one's index.lock
+    changes = git("--no-optional-locks", "status", "--porcelain", "--untracked-files=no", "--", ":/pidcrl",
+                  ":/recipes")
     return {"pidcrl_commit": commit, "pidcrl_modified": None if changes is None else bool(changes)}
 
 
