@@ -57,8 +57,10 @@ def code_commit() -> dict:
             return None
         return out.stdout.strip() if out.returncode == 0 else None
 
-    commit = git("rev-parse", "HEAD") or None
-    if commit is None:
+    # only pidcrl's own checkout: an installed copy inside another project's repository is not one
+    top = git("rev-parse", "--show-toplevel")
+    commit = git("rev-parse", "HEAD") if top and Path(top).resolve() / "pidcrl" == Path(__file__).resolve().parent else None
+    if not commit:
         return {"pidcrl_commit": None, "pidcrl_modified": None}
     # --no-optional-locks: no index refresh, so a git command of the user's at the same moment
     # never meets this one's index.lock

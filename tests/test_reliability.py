@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -112,17 +113,41 @@ def test_resume_extends_a_finished_run_like_one_long_run(tmp_path, classifier):
     assert {k: summary["finished_on"][k] for k in loaded} == loaded
 
 
-def test_code_commit_names_the_checkout_pidcrl_is_imported_from():
-    import pidcrl
+def _code_commit_of_a_copy(hardware: Path) -> dict:
+    """``code_commit`` of a copy of pidcrl/hardware.py at ``hardware``, imported from there."""
+    import importlib.util
 
-    package = Path(pidcrl.__file__).resolve().parent
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package, capture_output=True, text=True)
-    if head.returncode != 0:
-        assert code_commit() == {"pidcrl_commit": None, "pidcrl_modified": None}
-        return
-    changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/pidcrl", ":/recipes"],
-                             cwd=package, capture_output=True, text=True, check=True).stdout.strip()
-    assert code_commit() == {"pidcrl_commit": head.stdout.strip(), "pidcrl_modified": bool(changes)}
+    spec = importlib.util.spec_from_file_location("hardware_copy", hardware)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.code_commit()
+
+
+def test_code_commit_names_pidcrls_own_checkout_only(tmp_path):
+    import pidcrl.hardware
+
+    def git(*args, cwd=tmp_path):
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=cwd, check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    for folder in ("pidcrl", "site-packages/pidcrl"):  # a checkout of pidcrl; a copy installed in another repository
+        (tmp_path / folder).mkdir(parents=True)
+        shutil.copy(pidcrl.hardware.__file__, tmp_path / folder / "hardware.py")
+    git("add", "pidcrl")
+    git("commit", "-qm", "c")
+    head = git("rev-parse", "HEAD")
+    assert _code_commit_of_a_copy(tmp_path / "pidcrl" / "hardware.py") == {"pidcrl_commit": head,
+                                                                         "pidcrl_modified": False}
+    assert _code_commit_of_a_copy(tmp_path / "site-packages" / "pidcrl" / "hardware.py") == {
+        "pidcrl_commit": None, "pidcrl_modified": None}
+    with open(tmp_path / "pidcrl" / "hardware.py", "a") as f:
+        f.write("# changed\n")
+    assert _code_commit_of_a_copy(tmp_path / "pidcrl" / "hardware.py")["pidcrl_modified"] is True
+    # this process's answer: the commit of the checkout it runs from (CI: a clean clone)
+    if code_commit()["pidcrl_commit"] is not None:
+        package = Path(pidcrl.hardware.__file__).resolve().parent
+        assert code_commit()["pidcrl_commit"] == git("rev-parse", "HEAD", cwd=package)
 
 
 def test_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
