@@ -243,9 +243,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
                 print(f"wrote {shown}" + (" and its figures" if path.name == "report.md" else ""))
         elif args.command == "status":
-            from pidcrl.status import find_run_dirs, run_status, status_table
+            from pidcrl.status import find_run_dirs, status_table, statuses_of
 
-            print(status_table([run_status(d) for d in find_run_dirs(args.dirs)], relative_to=Path.cwd()), end="")
+            print(status_table(statuses_of(find_run_dirs(args.dirs)), relative_to=Path.cwd()), end="")
         elif args.command == "sweep":
             return _sweep(args)
         elif args.command == "selection":

@@ -20,7 +20,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 
 from pidcrl.agent import SACAgent
-from pidcrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from pidcrl.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, save_checkpoint
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.csvfiles import append_rows, truncate_rows_after
 from pidcrl.curricula import CURRICULA, Curriculum
@@ -32,10 +32,11 @@ from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
            "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run", "append_rows",
-           "eval_row", "curriculum_rows", "solved_reason", "finish_run"]
+           "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder"]
 
 CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
+LOCK = "running.json"  # the process training the run, while it does
 CURRICULUM_COLUMNS = ["step", "env", "goal_x", "goal_y", "reached"]
 EVAL_COLUMNS = ["step", "success_rate", "final_distance", "episode_length", "train_success", "wall_time_s"]
 
@@ -67,12 +68,76 @@ def finish_run(run_dir: Path, cfg: TrainConfig, summary: dict, *, curriculum: Cu
     run_dir = Path(run_dir)
     stats = {"curriculum_stats": curriculum.stats()} if hasattr(curriculum, "stats") else {}
     record = {**summary, **stats, "finished_on": machine_record()}
-    (run_dir / "summary.json").write_text(json.dumps(record, indent=2) + "\n")
+    atomic_write_bytes(run_dir / "summary.json", (json.dumps(record, indent=2) + "\n").encode())
     spec = get_maze(cfg.maze)
     plot_success_curves({f"{spec.name} {cfg.curriculum}": [run_dir / "eval.csv"]}, run_dir / "success.png",
                         title=f"{spec.name}, curriculum {cfg.curriculum}, seed {cfg.seed}")
     plot_curriculum_goals(run_dir / "curriculum.csv", spec, run_dir / "curriculum.png",
                           title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
+
+
+def lock_holder(run_dir: str | Path) -> dict | None:
+    """The process that trains the run in ``run_dir`` now (``{"pid", "host", "started"}`` from its
+    :data:`LOCK` file), ``None`` when none does. A lock left by a process that has ended (killed,
+    or a crashed machine: same host, no such process) counts as none; one from another host is
+    taken as live, since it cannot be checked from here."""
+    import socket
+
+    try:
+        holder = json.loads((Path(run_dir) / LOCK).read_text())
+        pid, host = int(holder["pid"]), str(holder["host"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if host != socket.gethostname():
+        return holder
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # another user's live process
+        return holder
+    return holder
+
+
+class run_lock:  # noqa: N801  (used as a context manager, like contextlib's)
+    """Holds ``run_dir`` for this process while it trains the run (the :data:`LOCK` file), so that
+    a second process (a resume typed while the run goes on, a sweep started twice) is refused
+    instead of writing into the same files. The lock goes when the block ends, however it ends;
+    one left by a killed process is stale and taken over. A ``run_dir`` the lock had to create is
+    removed again if the block leaves it empty (a start that fails leaves nothing behind).
+
+    Raises:
+        ConfigError: another live process holds ``run_dir``.
+    """
+
+    def __init__(self, run_dir: str | Path):
+        self.run_dir = Path(run_dir)
+        self._made: list[Path] = []
+
+    def __enter__(self) -> "run_lock":
+        import socket
+        import time
+
+        holder = lock_holder(self.run_dir)
+        if holder is not None and not (holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()):
+            raise ConfigError(f"{self.run_dir} is being trained by process {holder['pid']} on {holder['host']} "
+                              f"(since {holder.get('started', '?')}); wait for it or stop it first (if no such "
+                              f"process runs, delete {self.run_dir / LOCK})")
+        missing = [d for d in (self.run_dir, *self.run_dir.parents) if not d.exists()]
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._made = missing  # innermost first
+        record = {"pid": os.getpid(), "host": socket.gethostname(),
+                  "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+        (self.run_dir / LOCK).write_text(json.dumps(record) + "\n")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        (self.run_dir / LOCK).unlink(missing_ok=True)
+        for folder in self._made:
+            try:
+                folder.rmdir()  # only if empty
+            except OSError:
+                break
 
 
 def check_run_dir(run_dir: Path, *, overwrite: bool, resumable: bool = True) -> None:

@@ -31,8 +31,8 @@ from pidcrl.evaluation import evaluate
 from pidcrl.hardware import code_commit, resolve_device
 from pidcrl.mazes import MazeSpec, get_maze
 from pidcrl.run_state import (CURRICULUM_COLUMNS, EVAL_COLUMNS, RunParts, append_rows, check_run_dir, curriculum_rows,
-                              eval_row, finish_run, has_checkpoint, load_run_checkpoint, prepare_run_dir, save_run,
-                              solved_reason, truncate_after)
+                              eval_row, finish_run, has_checkpoint, load_run_checkpoint, prepare_run_dir, run_lock,
+                              save_run, solved_reason, truncate_after)
 from pidcrl.transforms import CurriculumGoal
 
 # the run's directory and state live in pidcrl.run_state, the learner's batches in pidcrl.batches;
@@ -114,17 +114,25 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
 
     Nothing is written to ``run_dir`` until every part of the run (envs, agent, curriculum with
     its Palette checkpoint, collector) has been built: a start that fails leaves the directory
-    as it was, and the corrected call can use it.
+    as it was, and the corrected call can use it. While the run trains, ``running.json`` names
+    its process (:func:`pidcrl.run_state.run_lock`): a second process started on the same
+    ``run_dir`` is refused, and ``pidcrl status`` shows the run as running.
 
     Raises:
-        ConfigError: for a bad config, or a ``run_dir`` that holds another run (without
-            ``overwrite``/``resume``).
+        ConfigError: for a bad config, a ``run_dir`` that holds another run (without
+            ``overwrite``/``resume``), or one that another live process is training.
         CheckpointError: ``resume`` without a readable checkpoint.
         TrainingDivergedError: a non-finite loss or Q-value (the last checkpoint is kept).
     """
     cfg.validate()
     code = code_commit()  # the code this process loaded, before a checkout can move on
     run_dir = Path(run_dir)
+    with run_lock(run_dir):  # a second process on the same run is refused
+        return _train(cfg, run_dir, code=code, overwrite=overwrite, resume=resume, progress=progress)
+
+
+def _train(cfg: TrainConfig, run_dir: Path, *, code: dict, overwrite: bool, resume: bool, progress: bool) -> Path:
+    """:func:`train`'s body, with ``run_dir`` held by this process."""
     if resume:
         state = load_run_checkpoint(run_dir, cfg)
     else:
@@ -157,6 +165,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
     if state:
         cfg.save(run_dir / "config.json")
         truncate_after(run_dir, collected)
+        (run_dir / "summary.json").unlink(missing_ok=True)  # a finished run extended: it is running again
     else:
         prepare_run_dir(run_dir, cfg, overwrite=overwrite)
         append_rows(eval_path, [EVAL_COLUMNS], mode="w")
@@ -174,7 +183,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, overwrite: bool = False, res
         parts.load_state_dict(state)
         counters.update(state["counters"])
     # each stretch of the run, resumed or not, and the code that trained it
-    counters["code"] = [*counters.get("code", []), {"from_step": collected, **code}]
+    # (a checkpoint from before pidcrl kept this record: its earlier stretches' code is unknown)
+    earlier = counters.get("code") or ([{"from_step": 0, "pidcrl_commit": None, "pidcrl_modified": None}]
+                                       if collected else [])
+    counters["code"] = [*earlier, {"from_step": collected, **code}]
     next_ckpt = (collected // cfg.checkpoint_every + 1) * cfg.checkpoint_every if cfg.checkpoint_every else None
 
     saved_step = collected if state else -1

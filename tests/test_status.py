@@ -1,13 +1,19 @@
 """``pidcrl status``: where run directories stand, read from their files alone."""
 
 import json
+import shlex
 import shutil
+import socket
+import subprocess
+import sys
 
 import pytest
+import torch
 
 from pidcrl.cli import main
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
-from pidcrl.status import find_run_dirs, run_status, status_table
+from pidcrl.run_state import LOCK, lock_holder
+from pidcrl.status import find_run_dirs, run_status, status_table, statuses_of
 from pidcrl.train import train
 
 from test_sweep import TINY
@@ -39,15 +45,90 @@ def test_status_of_finished_resumable_and_copied_runs(runs):
     assert find_run_dirs([runs]) == [runs / "copy", runs / "done", runs / "left"]
 
 
-def test_the_printed_command_continues_the_run(runs, tmp_path, capsys):
-    shutil.copytree(runs / "left", tmp_path / "left")
-    table = status_table([run_status(tmp_path / "left")], relative_to=tmp_path)
-    assert "| left | PointUMaze | none | 0 | fp32 | 0.2k / 0.4k | resumable from 0.2k | - | 0.00 |" in table
-    (command,) = [line.split() for line in table.splitlines() if line.startswith("    pidcrl train --resume")]
-    assert main([*command[1:-1], str(tmp_path / command[-1]), "--no-progress"]) == 0
-    after = run_status(tmp_path / "left")
-    assert after.evaluated == 400 and after.state == "finished (step budget)"
+def test_the_printed_command_continues_the_run(runs, tmp_path, monkeypatch):
+    shutil.copytree(runs / "left", tmp_path / "a run")
+    monkeypatch.chdir(tmp_path)
+    table = status_table([run_status(tmp_path / "a run")], relative_to=tmp_path)
+    assert "| a run | PointUMaze | none | 0 | fp32 | 0.2k / 0.4k | resumable from 0.2k | - | 0.00 |" in table
+    (command,) = [shlex.split(line) for line in table.splitlines() if line.startswith("    pidcrl train --resume")]
+    assert command == ["pidcrl", "train", "--resume", "a run"]
+    assert main([*command[1:], "--no-progress"]) == 0
+    after = run_status(tmp_path / "a run")
+    assert after.evaluated == 400 and after.state == "finished (step budget)" and not after.resumable
     assert "pidcrl train --resume" not in status_table([after])
+    assert not (tmp_path / "a run" / LOCK).exists()  # the lock went with the run
+
+
+def test_a_run_being_trained_is_shown_running_and_a_second_process_is_refused(runs, tmp_path):
+    from test_reliability import snapshot
+
+    shutil.copytree(runs / "left", tmp_path / "left")
+    trainer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        (tmp_path / "left" / LOCK).write_text(json.dumps({"pid": trainer.pid, "host": socket.gethostname(),
+                                                          "started": "2026-12-23 18:00:00 UTC"}))
+        status = run_status(tmp_path / "left")
+        assert status.state == f"running (pid {trainer.pid} on {socket.gethostname()}, last checkpoint 0.2k)"
+        assert not status.resumable and "pidcrl train --resume" not in status_table([status])
+        before = snapshot(tmp_path / "left")
+        cfg = TrainConfig.load(tmp_path / "left" / "config.json")
+        with pytest.raises(ConfigError, match=f"is being trained by process {trainer.pid} on .*wait for it or stop"):
+            train(cfg, tmp_path / "left", resume=True, progress=False)
+        assert snapshot(tmp_path / "left") == before
+    finally:
+        trainer.kill()
+        trainer.wait()
+    # the process has ended: its lock is stale, the run resumable, and a resume takes it over
+    assert lock_holder(tmp_path / "left") is None and run_status(tmp_path / "left").resumable
+    train(TrainConfig.load(tmp_path / "left" / "config.json"), tmp_path / "left", resume=True, progress=False)
+    assert run_status(tmp_path / "left").state == "finished (step budget)"
+    assert not (tmp_path / "left" / LOCK).exists()
+
+
+def test_a_failed_start_leaves_no_directory_behind(tmp_path, monkeypatch):
+    import pidcrl.train
+
+    def fail(*args, **kwargs):
+        assert (tmp_path / "new" / "seed0" / LOCK).is_file()  # held while the run is being built
+        raise RuntimeError("the collector could not be built")
+
+    monkeypatch.setattr(pidcrl.train, "make_run_collector", fail)
+    cfg = apply_overrides(TrainConfig(), [*TINY, "curriculum=none"])
+    with pytest.raises(RuntimeError, match="could not be built"):
+        train(cfg, tmp_path / "new" / "seed0", progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_what_status_makes_of_damaged_extended_and_old_runs(runs, tmp_path):
+    # a finished run extended with a larger budget: its old summary no longer says it is finished
+    shutil.copytree(runs / "done", tmp_path / "extended")
+    config = json.loads((tmp_path / "extended" / "config.json").read_text())
+    (tmp_path / "extended" / "config.json").write_text(json.dumps({**config, "total_steps": 400}))
+    assert run_status(tmp_path / "extended").state == "resumable from 0.2k"
+    # a row cut short by a kill, and a torn newest checkpoint: the rows and checkpoint before them
+    shutil.copytree(runs / "left", tmp_path / "torn")
+    with open(tmp_path / "torn" / "eval.csv", "a") as f:
+        f.write("300,0.")
+    (tmp_path / "torn" / "checkpoint.pt").write_bytes(b"torn")
+    torn = run_status(tmp_path / "torn")
+    assert torn.evaluated == 200 and torn.checkpoint == 100 and torn.state == "resumable from 0.1k"
+    # a checkpoint of a format this pidcrl does not resume
+    shutil.copytree(runs / "copy", tmp_path / "old")
+    torch.save({"format": "pidcrl-agent-1", "step": 200}, tmp_path / "old" / "checkpoint.pt")
+    old = run_status(tmp_path / "old")
+    assert "format 'pidcrl-agent-1', which this pidcrl does not resume" in old.state and not old.resumable
+    # an unreadable configuration is one row, not the end of the table
+    shutil.copytree(runs / "copy", tmp_path / "bad")
+    (tmp_path / "bad" / "config.json").write_text("{\"maze\": ")
+    table = status_table(statuses_of(find_run_dirs([tmp_path])), relative_to=tmp_path)
+    assert "| bad | - | - | - | - | - | unreadable: " in table and "| torn | PointUMaze |" in table
+    assert table.splitlines()[-1] == "    pidcrl train --resume torn"
+
+
+def test_run_directories_in_natural_order_each_once(runs, tmp_path):
+    for seed in (10, 2):
+        shutil.copytree(runs / "copy", tmp_path / f"seed{seed}")
+    assert find_run_dirs([tmp_path, tmp_path / "seed2"]) == [tmp_path / "seed2", tmp_path / "seed10"]
 
 
 def test_first_success_and_the_bf16_warning(runs, tmp_path, monkeypatch):
@@ -65,7 +146,7 @@ def test_first_success_and_the_bf16_warning(runs, tmp_path, monkeypatch):
     import pidcrl.status
 
     monkeypatch.setattr(pidcrl.status, "cpu_has_bf16", lambda: False)
-    assert "1 of these runs is in bf16" in status_table([status]) and "| bf16 |" in status_table([status])
+    assert "1 of the runs to continue is bf16" in status_table([status]) and "| bf16 |" in status_table([status])
     monkeypatch.setattr(pidcrl.status, "cpu_has_bf16", lambda: True)
     assert "in bf16" not in status_table([status])
 

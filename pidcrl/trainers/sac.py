@@ -51,7 +51,7 @@ from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.curricula import make_curriculum
 from pidcrl.hardware import code_commit
 from pidcrl.mazes import get_maze
-from pidcrl.run_state import check_run_dir, finish_run, prepare_run_dir
+from pidcrl.run_state import check_run_dir, finish_run, prepare_run_dir, run_lock
 from pidcrl.train import make_curriculum_goal, make_run_collector, make_run_envs, seed_run
 from pidcrl.trainers.hooks import AIMHook, CurriculumHook, EvaluationHook
 
@@ -157,17 +157,18 @@ def train_with_sac_trainer(cfg: TrainConfig, run_dir: str | Path, *, overwrite: 
     code = code_commit()  # the code this process loaded, before a checkout can move on
     run_dir = Path(run_dir)
     cfg = sac_trainer_config(cfg)
-    check_run_dir(run_dir, overwrite=overwrite, resumable=False)
-    run = make_sac_trainer(cfg, run_dir=run_dir, progress=progress)
-    prepare_run_dir(run_dir, cfg, overwrite=overwrite)
-    run.trainer.logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
-    start = time.perf_counter()
-    run.trainer.train()
-    finish_run(run_dir, cfg, {
-        "steps": int(run.trainer.collected_frames), "wall_time_s": round(time.perf_counter() - start, 3),
-        "stopped": run.evaluation.stopped or "step budget",
-        "curriculum_time_s": round(run.curriculum.time_s, 3), "eval_time_s": round(run.evaluation.time_s, 3),
-        "overlap_curriculum": False, "trainer": "torchrl.trainers.algorithms.SACTrainer",
-        "target_tau_per_step": cfg.agent.tau / cfg.agent.actor_update_every,
-        "code": [{"from_step": 0, **code}]}, curriculum=run.curriculum.curriculum)
+    with run_lock(run_dir):  # a second process on the same run is refused
+        check_run_dir(run_dir, overwrite=overwrite, resumable=False)
+        run = make_sac_trainer(cfg, run_dir=run_dir, progress=progress)
+        prepare_run_dir(run_dir, cfg, overwrite=overwrite)
+        run.trainer.logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
+        start = time.perf_counter()
+        run.trainer.train()
+        finish_run(run_dir, cfg, {
+            "steps": int(run.trainer.collected_frames), "wall_time_s": round(time.perf_counter() - start, 3),
+            "stopped": run.evaluation.stopped or "step budget",
+            "curriculum_time_s": round(run.curriculum.time_s, 3), "eval_time_s": round(run.evaluation.time_s, 3),
+            "overlap_curriculum": False, "trainer": "torchrl.trainers.algorithms.SACTrainer",
+            "target_tau_per_step": cfg.agent.tau / cfg.agent.actor_update_every,
+            "code": [{"from_step": 0, **code}]}, curriculum=run.curriculum.curriculum)
     return run_dir / "eval.csv"
