@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.pidcrl-installed
+TESTED := $(VENV)/.pidcrl-test-installed
 export MUJOCO_GL ?= egl
 
 .PHONY: setup demo test bench clean
@@ -14,8 +15,14 @@ TORCH_INDEX ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e .
 	touch $(STAMP)
+
+# the test extra (pytest, hypothesis, and diffusers and ray for the two tests that check against them)
+# only for the tests: `make demo` does without
+$(TESTED): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(TESTED)
 
 setup: $(STAMP)
 
@@ -23,7 +30,7 @@ demo: setup
 	$(BIN)/python recipes/point_umaze.py pidcrl --steps 5000 --out runs/demo --overwrite \
 		--set agent.hidden=256,256 --set agent.batch_size=256
 
-test: setup
+test: $(TESTED)
 	$(BIN)/python -m pytest tests
 
 bench: setup

@@ -348,6 +348,8 @@ def run_sweep(jobs: Iterable[SweepJob], *, executor: LocalPool | RayPool | None 
         finally:
             bar.close()
             executor.shutdown()
+    elif executor is not None:  # nothing to run: a pool made for the sweep is let go all the same
+        executor.shutdown()
     if report:
         result.reports = _reports(jobs)
     return result
