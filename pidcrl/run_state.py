@@ -94,8 +94,8 @@ def lock_holder(run_dir: str | Path) -> dict | None:
         os.kill(pid, 0)
     except ProcessLookupError:
         return None
-    except PermissionError:  # another user's live process
-        return holder
+    except PermissionError:
+        pass  # another user's live process
     return holder
 
 
