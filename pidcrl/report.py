@@ -52,7 +52,7 @@ def seed_cell(eval_csv: str | Path, hit: float | None) -> str:
     if hit is not None:
         return f"{hit:,.0f}"
     left = unfinished(eval_csv)
-    return "-" if left is None else f"- (unfinished, {_steps_k(left[0])} of {_steps_k(left[1])})"
+    return "-" if left is None else f"- (unfinished, {steps_k(left[0])} of {steps_k(left[1])})"
 
 
 def find_runs(directory: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -113,7 +113,8 @@ def rank_test(a: Sequence[float | None], b: Sequence[float | None]) -> dict[str,
     return {"u": float(res.statistic), "p": float(res.pvalue), "n_a": len(x), "n_b": len(y)}
 
 
-def _steps_k(step: float) -> str:
+def steps_k(step: float) -> str:
+    """A step count as the tables write it: ``0``, ``165k``, ``1.2M``."""
     return "0" if step == 0 else (f"{step / 1e6:g}M" if step >= 1e6 else f"{step / 1000:g}k")
 
 
@@ -158,7 +159,7 @@ def goal_window_table(runs: dict[str, Sequence[Path]], *, window: int | None = N
              "the share of the episodes' goals the agent reached / how far along the maze from the start to the final "
              "goal they lie on average (0 % in the start's cell, 100 % in the goal's); "
              "in brackets the number of seeds where not all of them last into the window:", "",
-             "| method | " + " | ".join(f"{_steps_k(a)}-{_steps_k(b)}" for a, b in zip(edges, edges[1:])) + " |",
+             "| method | " + " | ".join(f"{steps_k(a)}-{steps_k(b)}" for a, b in zip(edges, edges[1:])) + " |",
              "|---|" + "---|" * n]
     for label, seeds in per_label.items():
         cells = []

@@ -21,6 +21,7 @@ from typing import Sequence
 
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.hardware import cpu_has_bf16
+from pidcrl.report import steps_k
 from pidcrl.run_state import CHECKPOINT_FORMAT, CHECKPOINTS, lock_holder
 
 __all__ = ["RunStatus", "run_status", "find_run_dirs", "statuses_of", "status_table"]
@@ -71,13 +72,13 @@ class RunStatus:
         or a copy kept without its checkpoints: it can only start again, with ``--overwrite``)."""
         if self.running is not None:
             return f"running (pid {self.running['pid']} on {self.running['host']}, last checkpoint " + (
-                "none yet)" if self.checkpoint is None else f"{_k(self.checkpoint)})")
+                "none yet)" if self.checkpoint is None else f"{steps_k(self.checkpoint)})")
         if self.stopped is not None:
             return f"finished ({self.stopped})"
         if self.old_checkpoint is not None:
             return f"unfinished, its checkpoint is of format {self.old_checkpoint!r}, which this pidcrl does not resume"
         if self.checkpoint is not None:
-            return f"resumable from {_k(self.checkpoint)}"
+            return f"resumable from {steps_k(self.checkpoint)}"
         return "unfinished, no checkpoint"
 
     @property
@@ -85,10 +86,6 @@ class RunStatus:
         """Whether ``pidcrl train --resume`` continues it now."""
         return (self.running is None and self.stopped is None and self.old_checkpoint is None
                 and self.checkpoint is not None)
-
-
-def _k(step: int | float) -> str:
-    return f"{step / 1000:g}k"
 
 
 def _checkpoint_step(run_dir: Path) -> tuple[int | None, str | None]:
@@ -225,7 +222,7 @@ def status_table(statuses: Sequence[RunStatus | tuple[Path, str]], *, relative_t
             continue
         lines.append(
             f"| {cell(shown(s.run_dir))} | {s.maze} | {s.curriculum} | {s.seed} | {'bf16' if s.bf16 else 'fp32'} "
-            f"| {_k(s.evaluated)} / {_k(s.budget)} | {cell(s.state)} "
+            f"| {steps_k(s.evaluated)} / {steps_k(s.budget)} | {cell(s.state)} "
             f"| {'-' if s.first_success is None else f'{s.first_success:,}'} "
             f"| {'-' if s.last_success is None else f'{s.last_success:.2f}'} "
             f"| {'-' if s.wall_time_s is None else f'{s.wall_time_s / 3600:.1f}'} "
