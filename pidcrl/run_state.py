@@ -32,7 +32,7 @@ from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
            "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run", "append_rows",
-           "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder"]
+           "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder", "finished_summary"]
 
 CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
@@ -76,6 +76,22 @@ def finish_run(run_dir: Path, cfg: TrainConfig, summary: dict, *, curriculum: Cu
                           title=f"{spec.name}: {cfg.curriculum} curriculum goals, seed {cfg.seed}")
 
 
+def finished_summary(run_dir: str | Path, total_steps: int) -> dict | None:
+    """The ``summary.json`` of a run that has ended at a budget of ``total_steps`` (it ran them,
+    or it stopped solved), ``None`` while it has not: no summary, an unreadable one, or one left
+    from a shorter budget (a finished run being extended with ``--resume`` and a raised
+    ``total_steps``). The one rule ``pidcrl status`` and a sweep's skipping of done jobs share."""
+    try:
+        summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict):
+        return None
+    if str(summary.get("stopped", "")).startswith("solved") or summary.get("steps", 0) >= total_steps:
+        return summary
+    return None
+
+
 def lock_holder(run_dir: str | Path) -> dict | None:
     """The process that trains the run in ``run_dir`` now (``{"pid", "host", "started"}`` from its
     :data:`LOCK` file), ``None`` when none does. A lock left by a process that has ended (killed,
@@ -99,12 +115,55 @@ def lock_holder(run_dir: str | Path) -> dict | None:
     return holder
 
 
+def _link_or_create(record: Path, lock: Path) -> bool:
+    """Makes ``lock`` a name of the written ``record`` file, atomically; ``False`` if ``lock``
+    exists. Where the file system has no hard links, ``lock`` is created exclusively and the
+    record copied into it."""
+    try:
+        os.link(record, lock)
+        return True
+    except FileExistsError:
+        return False
+    except OSError:  # no hard links here
+        pass
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "wb") as f:
+        f.write(record.read_bytes())
+    return True
+
+
+def _move_aside_if_unchanged(lock: Path, aside: Path) -> None:
+    """Removes a stale ``lock`` (one whose holder has ended, or this process's own left-over). If
+    another process replaced it with its fresh lock after it was read, what was moved is linked
+    back and the caller's loop then finds that process live. (Only a third process taking the
+    name in the instant between the move and the link back could still go unrefused.)"""
+    try:
+        before = lock.read_bytes()
+        os.rename(lock, aside)
+    except FileNotFoundError:
+        return  # gone meanwhile: the caller tries again
+    try:
+        if aside.read_bytes() != before:
+            _link_or_create(aside, lock)
+    finally:
+        aside.unlink(missing_ok=True)
+
+
 class run_lock:  # noqa: N801  (used as a context manager, like contextlib's)
     """Holds ``run_dir`` for this process while it trains the run (the :data:`LOCK` file), so that
     a second process (a resume typed while the run goes on, a sweep started twice) is refused
     instead of writing into the same files. The lock goes when the block ends, however it ends;
     one left by a killed process is stale and taken over. A ``run_dir`` the lock had to create is
     removed again if the block leaves it empty (a start that fails leaves nothing behind).
+
+    Taking the lock is atomic: the record is written to a file of this process's own and linked to
+    :data:`LOCK` (a link fails where the name exists), so of processes started on one directory in
+    the same instant exactly one holds it, and no process reads a half-written record. A stale lock
+    is moved aside before it is replaced, and put back if what was moved turns out to be another
+    process's fresh lock.
 
     Raises:
         ConfigError: another live process holds ``run_dir``.
@@ -118,26 +177,40 @@ class run_lock:  # noqa: N801  (used as a context manager, like contextlib's)
         import socket
         import time
 
-        holder = lock_holder(self.run_dir)
-        if holder is not None and not (holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()):
-            raise ConfigError(f"{self.run_dir} is being trained by process {holder['pid']} on {holder['host']} "
-                              f"(since {holder.get('started', '?')}); wait for it or stop it first (if no such "
-                              f"process runs, delete {self.run_dir / LOCK})")
         missing = [d for d in (self.run_dir, *self.run_dir.parents) if not d.exists()]
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._made = missing  # innermost first
         record = {"pid": os.getpid(), "host": socket.gethostname(),
                   "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
-        (self.run_dir / LOCK).write_text(json.dumps(record) + "\n")
+        lock, own = self.run_dir / LOCK, self.run_dir / f"{LOCK}.{record['host']}.{record['pid']}"
+        own.write_text(json.dumps(record) + "\n")
+        try:
+            while not _link_or_create(own, lock):
+                holder = lock_holder(self.run_dir)
+                if holder is not None and not (holder["pid"] == record["pid"] and holder["host"] == record["host"]):
+                    raise ConfigError(
+                        f"{self.run_dir} is being trained by process {holder['pid']} on {holder['host']} (since "
+                        f"{holder.get('started', '?')}); wait for it or stop it first (if no such process runs, "
+                        f"delete {lock})")
+                _move_aside_if_unchanged(lock, own.with_name(own.name + ".stale"))
+        except BaseException:
+            own.unlink(missing_ok=True)
+            self._release(holding=False)
+            raise
+        own.unlink()
         return self
 
-    def __exit__(self, *exc) -> None:
-        (self.run_dir / LOCK).unlink(missing_ok=True)
+    def _release(self, *, holding: bool) -> None:
+        if holding:
+            (self.run_dir / LOCK).unlink(missing_ok=True)
         for folder in self._made:
             try:
                 folder.rmdir()  # only if empty
             except OSError:
                 break
+
+    def __exit__(self, *exc) -> None:
+        self._release(holding=True)
 
 
 def check_run_dir(run_dir: Path, *, overwrite: bool, resumable: bool = True) -> None:

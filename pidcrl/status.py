@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import datetime
-import json
 import re
 import shlex
 from dataclasses import dataclass
@@ -22,7 +21,7 @@ from typing import Sequence
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.hardware import cpu_has_bf16
 from pidcrl.report import steps_k
-from pidcrl.run_state import CHECKPOINT_FORMAT, CHECKPOINTS, lock_holder
+from pidcrl.run_state import CHECKPOINT_FORMAT, CHECKPOINTS, finished_summary, lock_holder
 
 __all__ = ["RunStatus", "run_status", "find_run_dirs", "statuses_of", "status_table"]
 
@@ -120,18 +119,6 @@ def _eval_rows(eval_csv: Path) -> list[dict[str, float]]:
     return [r for r in rows if "step" in r and "success_rate" in r]
 
 
-def _summary(run_dir: Path, budget: int) -> dict:
-    """``summary.json``, or ``{}`` when there is none, it is unreadable, or it is older than the
-    run's budget (a finished run being extended: ``steps`` below a raised ``total_steps``)."""
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    if summary.get("stopped") == "step budget" and summary.get("steps", budget) < budget:
-        return {}
-    return summary
-
-
 def run_status(run_dir: str | Path) -> RunStatus:
     """The state of one run directory (one that holds a ``config.json``).
 
@@ -156,7 +143,7 @@ def run_status(run_dir: str | Path) -> RunStatus:
     return RunStatus(
         run_dir=run_dir, maze=cfg.maze, curriculum=curriculum, seed=cfg.seed, budget=cfg.total_steps,
         bf16=bool(cfg.agent.bf16), evaluated=int(last.get("step", 0)), checkpoint=checkpoint,
-        stopped=_summary(run_dir, cfg.total_steps).get("stopped"),
+        stopped=(finished_summary(run_dir, cfg.total_steps) or {}).get("stopped"),
         first_success=None if hit is None else int(hit), last_success=last.get("success_rate"),
         wall_time_s=last.get("wall_time_s"), updated=updated, running=lock_holder(run_dir),
         old_checkpoint=old_format)

@@ -150,7 +150,7 @@ def job_status(job: SweepJob) -> str:
     ``"resume"`` (this run with a checkpoint), ``"restart"`` (this run, stopped before its first
     checkpoint: nothing to keep), ``"new"`` (no run there) or ``"other"`` (another run: its
     ``config.json`` differs from the job's in more than ``total_steps``)."""
-    from pidcrl.run_state import has_checkpoint
+    from pidcrl.run_state import finished_summary, has_checkpoint
 
     run_dir = Path(job.run_dir)
     if not (run_dir / "config.json").is_file():
@@ -161,11 +161,8 @@ def job_status(job: SweepJob) -> str:
         return "other"
     if {**theirs, "total_steps": 0} != {**job.config, "total_steps": 0}:
         return "other"
-    summary = run_dir / "summary.json"
-    if summary.is_file():
-        s = json.loads(summary.read_text())
-        if s.get("steps", 0) >= job.config["total_steps"] or str(s.get("stopped", "")).startswith("solved"):
-            return "done"
+    if finished_summary(run_dir, job.config["total_steps"]) is not None:
+        return "done"
     return "resume" if has_checkpoint(run_dir) else "restart"
 
 

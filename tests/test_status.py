@@ -99,6 +99,89 @@ def test_a_failed_start_leaves_no_directory_behind(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+_RACER = """
+import contextlib, json, pathlib, sys, time
+from pidcrl.config import ConfigError
+from pidcrl.run_state import run_lock
+sync, me, dirs = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+(sync / f"ready.{me}").touch()
+while not (sync / "go").exists():
+    time.sleep(0.001)
+held = {}
+with contextlib.ExitStack() as stack:
+    for d in dirs:
+        try:
+            stack.enter_context(run_lock(d))
+            held[d] = True
+        except ConfigError:
+            held[d] = False
+    (sync / f"result.{me}").write_text(json.dumps(held))
+    while not (sync / "release").exists():
+        time.sleep(0.01)
+"""
+
+
+def test_of_processes_started_at_once_exactly_one_holds_the_run(tmp_path):
+    """Four processes released at the same instant on two directories, one without a lock and one
+    with a lock left by an ended process: each directory is held by exactly one of them, and
+    nothing is left behind once they end."""
+    import time
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    fresh, stale, sync = tmp_path / "fresh", tmp_path / "stale", tmp_path / "sync"
+    for d in (fresh, stale, sync):
+        d.mkdir()
+    (stale / LOCK).write_text(json.dumps({"pid": ended.pid, "host": socket.gethostname(), "started": "earlier"}))
+    racers = [subprocess.Popen([sys.executable, "-c", _RACER, str(sync), str(i), str(fresh), str(stale)])
+              for i in range(4)]
+    try:
+        deadline = time.monotonic() + 300
+        while len(list(sync.glob("ready.*"))) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        (sync / "go").touch()
+        while len(list(sync.glob("result.*"))) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        results = [json.loads(f.read_text()) for f in sync.glob("result.*")]
+        assert len(results) == 4
+        for d in (fresh, stale):
+            assert sum(r[str(d)] for r in results) == 1, results
+            holder = lock_holder(d)
+            assert holder is not None and holder["pid"] in [r.pid for r in racers]
+    finally:
+        (sync / "release").touch()
+        for r in racers:
+            r.wait(timeout=60)
+    assert [r.returncode for r in racers] == [0, 0, 0, 0]
+    assert list(fresh.iterdir()) == [] and list(stale.iterdir()) == []  # no lock, no record file, nothing aside
+
+
+def test_the_lock_where_the_file_system_has_no_hard_links(tmp_path, monkeypatch):
+    import os
+
+    from pidcrl.run_state import run_lock
+
+    def no_links(*args, **kwargs):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    with run_lock(tmp_path / "run"):
+        assert lock_holder(tmp_path / "run")["pid"] == os.getpid()
+        assert [f.name for f in (tmp_path / "run").iterdir()] == [LOCK]
+    assert list(tmp_path.iterdir()) == []
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        (tmp_path / "run").mkdir()
+        (tmp_path / "run" / LOCK).write_text(json.dumps({"pid": other.pid, "host": socket.gethostname()}))
+        with pytest.raises(ConfigError, match=f"being trained by process {other.pid}"):
+            run_lock(tmp_path / "run").__enter__()
+    finally:
+        other.kill()
+        other.wait()
+    with run_lock(tmp_path / "run"):  # now stale: taken over
+        assert lock_holder(tmp_path / "run")["pid"] == os.getpid()
+
+
 def test_what_status_makes_of_damaged_extended_and_old_runs(runs, tmp_path):
     # a finished run extended with a larger budget: its old summary no longer says it is finished
     shutil.copytree(runs / "done", tmp_path / "extended")
@@ -164,3 +247,19 @@ def test_status_cli_and_its_refusals(runs, tmp_path, capsys):
     (tmp_path / "config.json").write_text("{\"maze\": ")  # torn
     with pytest.raises(ConfigError, match="not a run configuration"):
         run_status(tmp_path)
+
+
+@pytest.mark.parametrize("summary, budget, finished", [
+    ({"steps": 400, "stopped": "step budget"}, 400, True),
+    ({"steps": 200, "stopped": "step budget"}, 400, False),  # left from a shorter budget: being extended
+    ({"steps": 150, "stopped": "solved: 5 consecutive evaluations at success 1.0"}, 400, True),
+    ('{"steps": 40', 400, False),  # torn
+    ("[1, 2]", 400, False),
+    (None, 400, False),
+])
+def test_finished_summary_of_finished_extended_and_torn_summaries(tmp_path, summary, budget, finished):
+    from pidcrl.run_state import finished_summary
+
+    if summary is not None:
+        (tmp_path / "summary.json").write_text(summary if isinstance(summary, str) else json.dumps(summary))
+    assert (finished_summary(tmp_path, budget) is not None) == finished
