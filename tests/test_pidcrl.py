@@ -58,26 +58,29 @@ def test_score_selector_on_env_with_check_env_specs(checkpoint, selector):
     assert probs.shape == (2, 3, 3) and torch.all(probs[~td["next", "candidate_valid"]] == 0)
 
 
-@pytest.mark.parametrize("num_envs", [1, 2])
-def test_aim_selector_on_env_with_check_env_specs(checkpoint, num_envs, monkeypatch):
-    """The AIM selector reads its start from any key: on an env, the agent's position
-    (``achieved_goal``), so each step ranks the candidates by AIM's distance from where the agent is.
-    The Q selectors read a whole episode (``observation`` and ``action`` over ``[T]``), which an
-    env step does not hold; they are tested in a ``Compose`` and on a replay buffer."""
-    from pidcrl.transforms.goal_selection import AIMSelection, _aim_scores
-
-    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
-    inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
-    known = torch.tensor([[4.0, 0.0], [8.0, 8.0], [0.0, 8.0]])  # the untrained model's are rarely valid
+def _inpaint_known(inpaint, monkeypatch, known, valid):
+    """Palette's proposals replaced by ``known`` candidates (the untrained model's are rarely valid)."""
     propose = inpaint.palette.propose
 
     def replaced(*args, **kwargs):
         out = propose(*args, **kwargs)
-        out["goals"], out["valid"] = known.expand_as(out["goals"]).clone(), torch.tensor([True, True, False]).expand_as(
-            out["valid"]).clone()
+        out["goals"], out["valid"] = known.expand_as(out["goals"]).clone(), valid.expand_as(out["valid"]).clone()
         return out
 
     monkeypatch.setattr(inpaint.palette, "propose", replaced)
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_aim_selector_on_env_with_check_env_specs(checkpoint, num_envs, monkeypatch):
+    """The AIM selector reads its start from any key: on an env, the agent's position
+    (``achieved_goal``), so each step ranks the candidates by AIM's distance from where the agent is.
+    (The Q selectors on an env: the next test.)"""
+    from pidcrl.transforms.goal_selection import AIMSelection, _aim_scores
+
+    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
+    inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
+    known = torch.tensor([[4.0, 0.0], [8.0, 8.0], [0.0, 8.0]])
+    _inpaint_known(inpaint, monkeypatch, known, torch.tensor([True, True, False]))
     sel = AIMSelection(aim_loss, start_key="achieved_goal", temperature=0.0, seed=0)
     env = make_env(U, num_envs=num_envs, seed=0).append_transform(
         Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, sel))
@@ -89,6 +92,37 @@ def test_aim_selector_on_env_with_check_env_specs(checkpoint, num_envs, monkeypa
     far = -_aim_scores(aim_loss, nxt["achieved_goal"].reshape(-1, 2), known[:2].expand(num_envs * 3, 2, 2))
     torch.testing.assert_close(nxt["curriculum_goal"].reshape(-1, 2), known[far.argmax(-1)])
     assert not nxt["selection_fallback"].any()
+
+
+@pytest.mark.parametrize("selector", ["q", "aim_q"])
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_q_selectors_on_env_with_check_env_specs(checkpoint, selector, num_envs, monkeypatch):
+    """A step holds no episode, so on an env the Q selectors score each candidate at the step's own
+    observation (``episode_key=None``): ``Q(o, g, pi(o, g))``, and AIM + Q adds ``-f(s, g)`` from
+    the agent's position. At temperature 0 each step takes the best valid candidate."""
+    from pidcrl.transforms.goal_selection import AIMQSelection, QSelection, _aim_scores, policy_value
+
+    torch.manual_seed(0)
+    env = make_env(U, num_envs=num_envs, seed=0)
+    agent = make_sac_agent(env, U, SACConfig(hidden=(16, 16)))
+    aim_loss, _, _ = make_aim(U, AIMConfig(hidden=(8, 8)), SACConfig())
+    inpaint = PaletteInpainting(checkpoint, spec=U, k=3, seed=0)
+    known = torch.tensor([[4.0, 0.0], [8.0, 8.0], [0.0, 8.0]])
+    _inpaint_known(inpaint, monkeypatch, known, torch.tensor([True, True, False]))
+    sel = (QSelection(agent.loss, episode_key=None, temperature=0.0, seed=0) if selector == "q" else
+           AIMQSelection(agent.loss, aim_loss, episode_key=None, start_key="achieved_goal", temperature=0.0, seed=0))
+    env = env.append_transform(Compose(TrajectoryHeatmap(inpaint.geometry), inpaint, sel))
+    check_env_specs(env)
+    nxt = env.rollout(4)["next"]
+    obs, here = nxt["observation"].reshape(-1, 1, nxt["observation"].shape[-1]), nxt["achieved_goal"].reshape(-1, 2)
+    goals = known[:2].expand(obs.shape[0], 2, 2)
+    score = policy_value(agent.loss, obs.expand(-1, 2, -1), goals)
+    if selector == "aim_q":
+        score = 10.0 * score - _aim_scores(aim_loss, here, goals)
+    assert (score[:, 0] - score[:, 1]).abs().min() > 1e-4  # a ranking to get right at every step
+    torch.testing.assert_close(nxt["curriculum_goal"].reshape(-1, 2), known[score.argmax(-1)])
+    probs = nxt["selection_probs"].reshape(-1, 3)
+    assert torch.all(probs[:, 2] == 0) and torch.all(probs.amax(-1) == 1) and not nxt["selection_fallback"].any()
 
 
 def test_inpainting_in_serial_env(checkpoint):

@@ -15,7 +15,9 @@ Selectors (shared reference section 5):
   potential normalises its inputs itself, exactly as it did in training.
 * :class:`QSelection` - ``softmax(Q(g) / temperature)``: ``Q(g)`` is the twin-Q mean averaged
   over the last episode's observations and actions with ``g`` substituted as the goal: goals the
-  agent already values (reachable from where it went) are preferred.
+  agent already values (reachable from where it went) are preferred. On a stream of env steps,
+  where a step holds no episode (``episode_key=None``), ``Q(g)`` is the agent's value of ``g`` from
+  the step's observation, ``Q(o, g, pi(o, g))`` (:func:`policy_value`).
 * :class:`AIMQSelection` - ``softmax((w_q Q(g) - w_aim f(s0, g)) / temperature)``, reference
   weights ``w_q = 10``, ``w_aim = 1``.
 * :class:`MazeProgressSelection` - not the paper's: ``softmax(c(g) / temperature)``, ``c(g)`` the
@@ -273,6 +275,18 @@ def policy_value(sac_loss, observation: Tensor, goal: Tensor) -> Tensor:
     return twin_q(sac_loss, observation, goal, deterministic_action(sac_loss, observation, goal))
 
 
+def _q_scores(sac_loss, tensordict: TensorDictBase, goals: Tensor, *, episode_key: NestedKey | None,
+              observation_key: NestedKey) -> Tensor:
+    """``Q(g)`` ``[B, k]`` of the Q selectors: over the episode at ``episode_key``
+    (:func:`twin_q_over_trajectory`), or with ``episode_key=None`` at the step's own observation
+    (:func:`policy_value`)."""
+    if episode_key is not None:
+        return twin_q_over_trajectory(sac_loss, tensordict.get(episode_key), goals)
+    B, k = goals.shape[:2]
+    observation = tensordict.get(observation_key).reshape(B, -1)
+    return policy_value(sac_loss, observation[:, None].expand(B, k, -1), goals)
+
+
 def twin_q_over_trajectory(sac_loss, episode: TensorDictBase, goals: Tensor) -> Tensor:
     """Mean over the twin Q-networks and over the episode's steps of ``Q(o_t, g, a_t)`` for every
     candidate ``g``: ``episode`` ``[B, T]`` (``observation``, ``action``), ``goals`` ``[B, k, 2]`` -> ``[B, k]``."""
@@ -311,39 +325,55 @@ class QSelection(ScoreSelection):
 
     Args:
         sac_loss: torchrl's ``SACLoss`` (its current twin Q-networks are used).
-        episode_key: the last episode ``[..., T]`` with ``observation`` and ``action``.
+        episode_key: the last episode ``[..., T]`` with ``observation`` and ``action``; ``None``
+            to score each candidate at the step's own observation (a stream of env steps).
+        observation_key: the observation read when ``episode_key`` is ``None``.
         **kwargs: see :class:`ScoreSelection`.
     """
 
-    def __init__(self, sac_loss, *, episode_key: NestedKey = "episode", **kwargs):
+    def __init__(self, sac_loss, *, episode_key: NestedKey | None = "episode",
+                 observation_key: NestedKey = "observation", **kwargs):
         super().__init__(**kwargs)
         self.sac_loss = sac_loss
-        self.episode_key = episode_key
+        self.episode_key, self.observation_key = episode_key, observation_key
 
     @classmethod
     def from_networks(cls, networks, **kwargs) -> "QSelection":
         return cls(networks.sac_loss, **kwargs)
 
     def scores(self, tensordict, goals):
-        return twin_q_over_trajectory(self.sac_loss, tensordict.get(self.episode_key), goals)
+        return _q_scores(self.sac_loss, tensordict, goals, episode_key=self.episode_key,
+                         observation_key=self.observation_key)
 
 
 class AIMQSelection(ScoreSelection):
-    """``softmax((q_weight Q(g) - aim_weight f(s0, g)) / temperature)`` (see the module docstring)."""
+    """``softmax((q_weight Q(g) - aim_weight f(s0, g)) / temperature)`` (see the module docstring).
+
+    Args:
+        sac_loss: torchrl's ``SACLoss`` (its current twin Q-networks are used).
+        aim_loss: the :class:`~pidcrl.objectives.AIMLoss` (its current potential is used).
+        q_weight, aim_weight: the weights of ``Q(g)`` and of the potential.
+        start_key: the episode's start position ``[..., 2]`` (on a stream of env steps, for
+            example, the agent's position ``achieved_goal``).
+        episode_key, observation_key: where ``Q(g)`` is read, as in :class:`QSelection`.
+        **kwargs: see :class:`ScoreSelection`.
+    """
 
     def __init__(self, sac_loss, aim_loss, *, q_weight: float = 10.0, aim_weight: float = 1.0,
-                 start_key: NestedKey = "start", episode_key: NestedKey = "episode", **kwargs):
+                 start_key: NestedKey = "start", episode_key: NestedKey | None = "episode",
+                 observation_key: NestedKey = "observation", **kwargs):
         super().__init__(**kwargs)
         self.sac_loss, self.aim_loss = sac_loss, aim_loss
         self.q_weight, self.aim_weight = float(q_weight), float(aim_weight)
-        self.start_key, self.episode_key = start_key, episode_key
+        self.start_key, self.episode_key, self.observation_key = start_key, episode_key, observation_key
 
     @classmethod
     def from_networks(cls, networks, **kwargs) -> "AIMQSelection":
         return cls(networks.sac_loss, networks.aim_loss, **kwargs)
 
     def scores(self, tensordict, goals):
-        q = twin_q_over_trajectory(self.sac_loss, tensordict.get(self.episode_key), goals)
+        q = _q_scores(self.sac_loss, tensordict, goals, episode_key=self.episode_key,
+                      observation_key=self.observation_key)
         f = _aim_scores(self.aim_loss, tensordict.get(self.start_key).reshape(-1, 2), goals)
         return self.q_weight * q - self.aim_weight * f
 
