@@ -1,6 +1,6 @@
 """Where one PIDCRL inpainting call goes (k candidates of one episode), and what a faster UNet layout buys.
 
-    python benchmarks/palette_latency.py [--maze PointUMaze] [--k 8] [--repeats 30] [--threads 1]
+    python benchmarks/palette_latency.py [--maze PointUMaze] [--k 8] [--repeats 30] [--threads 1] [--model NAME=PATH ...]
 
 On held-out episodes of the maze's shipped teacher recording, with the maze's shipped Palette
 model and its own sampler settings, one torch thread by default (the overlapped loop gives the
@@ -10,6 +10,7 @@ selector over the candidates; then the whole call with the UNet in ``channels_la
 format, in fp32 where the default samples under native bf16 autocast, and, where it compiles,
 under ``torch.compile`` (inference only), each checked to give the
 same candidates' validity and nearly the same goals as the default (the candidate-quality check).
+With ``--model``, other models of the maze (UNet variants) are timed beside the shipped one.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
+    p.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
+                   help="another palette.pt of the maze (a UNet variant) to time beside the shipped one, "
+                        "in alternating rounds (repeatable); its candidate quality is `pidcrl palette eval`'s")
     args = p.parse_args()
     print(describe())  # every figure below is of this CPU
     torch.set_num_threads(args.threads)
@@ -122,6 +126,35 @@ def main() -> None:
         diff = (goals_v - ref_goals)[both].abs().max().item() if both.any() else float("nan")
         print(f"| {name} | {ms:.1f} (first call {first:.1f} s) | {base['whole propose()'] / ms:.2f}x | "
               f"{'yes' if torch.equal(valid_v, ref_valid) else 'no'} | {diff:.3g} |", flush=True)
+
+    if args.model:
+        time_models(palette, heat, spec, args)
+
+
+def time_models(palette, heat, spec, args) -> None:
+    """The whole call of each ``--model`` beside the shipped model's, in three alternating rounds
+    (so that a change in the machine's load falls on all of them alike); the median of the rounds."""
+    models = {"shipped": palette}
+    for item in args.model:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--model wants NAME=PATH, got {item!r}")
+        models[name] = load_palette(path, spec)
+        if models[name].geometry.shape != palette.geometry.shape:
+            raise SystemExit(f"{path} draws {models[name].geometry.shape} images, the shipped model "
+                             f"{palette.geometry.shape}: time models of one maze and resolution")
+    rounds = {name: [] for name in models}
+    for _ in range(3):
+        for name, pal in models.items():
+            gen = torch.Generator().manual_seed(0)
+            rounds[name].append(median_ms(lambda: pal.propose(heat, k=args.k, generator=gen), max(args.repeats // 3, 5)))
+    ms = {name: sorted(r)[1] for name, r in rounds.items()}
+    print("\n| model | UNet | parameters | whole propose() (ms; rounds) | vs shipped |\n|---|---|---|---|---|")
+    for name, pal in models.items():
+        u = pal.config.unet
+        print(f"| {name} | {u.base_channels} x {'-'.join(map(str, u.channel_mult))}, groups {u.groups} | "
+              f"{sum(q.numel() for q in pal.network.parameters()):,} | {ms[name]:.1f} "
+              f"({', '.join(f'{x:.1f}' for x in rounds[name])}) | {ms['shipped'] / ms[name]:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":
