@@ -261,7 +261,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(path.read_text())
             print(f"wrote {path}")
         elif args.command == "train":
-            _run(TrainConfig(maze=args.maze), args)
+            from pidcrl.run_state import INTERRUPTED, sigterm_as_interrupt
+
+            try:
+                with sigterm_as_interrupt():  # `kill PID` unwinds the run as Ctrl-C does
+                    _run(TrainConfig(maze=args.maze), args)
+            except KeyboardInterrupt:
+                print(INTERRUPTED, file=sys.stderr)
+                return 130
         elif args.command == "mazes":
             from pidcrl.mazes import MAZES
 

@@ -23,6 +23,7 @@ runs that curriculum and files it under ``<root>/<NAME>`` (PIDCRL: ``pidcrl-<sel
 from __future__ import annotations
 
 import argparse
+import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -228,33 +229,44 @@ def run_recipe(recipe: Recipe, argv: Sequence[str] | None = None, *, description
     args = parser.parse_args(argv)
     root = args.out or Path("runs") / recipe.maze
     seeds = args.seed or [recipe.rl.seed]
+    from pidcrl.run_state import INTERRUPTED, sigterm_as_interrupt
+
     try:
-        if args.phase == "teacher":
-            return _rl_phase(recipe, args, root, "outpace", "teacher", seeds=args.seed or [recipe.teacher_seed],
-                             record=True)
-        if args.phase == "palette":
-            return [_palette_phase(recipe, args, root)]
-        if args.phase in ("outpace", "none") or args.phase not in PHASES:  # a baseline: hgg, alp_gmm, vds, ...
-            return _rl_phase(recipe, args, root, args.phase, seeds=seeds)
-        if args.phase == "report":
-            return [_report(recipe, root)]
-        own = root / "palette" / "palette.pt"
-        if args.phase == "sweep":
-            return _sweep_phase(recipe, args, root, seeds=seeds,
-                                checkpoint=str(args.checkpoint or (own if own.exists() else "")))
-        if args.phase in ("pidcrl", "trainer"):
-            ckpt = str(args.checkpoint or (own if own.exists() else ""))
-            return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds, checkpoint=ckpt,
-                             stock_trainer=args.phase == "trainer")
-        # pipeline
-        tseed = recipe.teacher_seed
-        done = []
-        done += _rl_phase(recipe, args, root, "outpace", "teacher", seeds=[tseed], record=True, skip_existing=True)
-        done.append(_palette_phase(recipe, args, root, skip_existing=True))
-        done += _rl_phase(recipe, args, root, "pidcrl", seeds=seeds,
-                          checkpoint=str(args.checkpoint or own), skip_existing=True)
-        done.append(_report(recipe, root))
-        return done
+        # `kill PID` unwinds a phase's runs as Ctrl-C does (not a sweep's parent: it would wait for its workers)
+        with contextlib.nullcontext() if args.phase == "sweep" else sigterm_as_interrupt():
+            return _run_phase(recipe, args, root, seeds)
     except (ConfigError, CheckpointError) as err:
         parser.exit(2, f"error: {err}\n")
+    except KeyboardInterrupt:
+        parser.exit(130, f"{INTERRUPTED}\n")
+
+
+def _run_phase(recipe: Recipe, args, root: Path, seeds: list[int]) -> list[Path]:
+    """The phase ``args.phase`` of ``recipe`` (see :func:`run_recipe`)."""
+    if args.phase == "teacher":
+        return _rl_phase(recipe, args, root, "outpace", "teacher", seeds=args.seed or [recipe.teacher_seed],
+                         record=True)
+    if args.phase == "palette":
+        return [_palette_phase(recipe, args, root)]
+    if args.phase in ("outpace", "none") or args.phase not in PHASES:  # a baseline: hgg, alp_gmm, vds, ...
+        return _rl_phase(recipe, args, root, args.phase, seeds=seeds)
+    if args.phase == "report":
+        return [_report(recipe, root)]
+    own = root / "palette" / "palette.pt"
+    if args.phase == "sweep":
+        return _sweep_phase(recipe, args, root, seeds=seeds,
+                            checkpoint=str(args.checkpoint or (own if own.exists() else "")))
+    if args.phase in ("pidcrl", "trainer"):
+        ckpt = str(args.checkpoint or (own if own.exists() else ""))
+        return _rl_phase(recipe, args, root, "pidcrl", seeds=seeds, checkpoint=ckpt,
+                         stock_trainer=args.phase == "trainer")
+    # pipeline
+    tseed = recipe.teacher_seed
+    done = []
+    done += _rl_phase(recipe, args, root, "outpace", "teacher", seeds=[tseed], record=True, skip_existing=True)
+    done.append(_palette_phase(recipe, args, root, skip_existing=True))
+    done += _rl_phase(recipe, args, root, "pidcrl", seeds=seeds,
+                      checkpoint=str(args.checkpoint or own), skip_existing=True)
+    done.append(_report(recipe, root))
+    return done
 

@@ -6,6 +6,7 @@ bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -32,7 +33,8 @@ from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
            "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run", "append_rows",
-           "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder", "finished_summary"]
+           "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder", "finished_summary",
+           "sigterm_as_interrupt", "INTERRUPTED"]
 
 CHECKPOINT_FORMAT = "pidcrl-agent-2"
 CHECKPOINTS = ("checkpoint.pt", "checkpoint.prev.pt")  # the newest, and the one before it
@@ -211,6 +213,36 @@ class run_lock:  # noqa: N801  (used as a context manager, like contextlib's)
 
     def __exit__(self, *exc) -> None:
         self._release(holding=True)
+
+
+INTERRUPTED = ("interrupted: a run stopped here keeps its last checkpoint; continue it with the same command "
+               "and --resume")
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """While the block runs, SIGTERM (``kill PID``, a scheduler stopping a job) interrupts it as
+    Ctrl-C does (``KeyboardInterrupt``) instead of ending the process on the spot, so that a run
+    being stopped unwinds: its :data:`LOCK` goes and its envs and workers close; it continues from
+    its last checkpoint with ``--resume``, as after any kill. Only in the main thread, and only
+    where SIGTERM has its default action (a handler set by the caller is kept). The entry points
+    of single runs use it (``pidcrl train``, a recipe's phases); a sweep's parent does not, since
+    unwinding it would wait for its workers' runs."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def check_run_dir(run_dir: Path, *, overwrite: bool, resumable: bool = True) -> None:

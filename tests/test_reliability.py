@@ -95,6 +95,72 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     assert load_trajectories(killed / "dataset").batch_size == (9,)
 
 
+TERMER = textwrap.dedent("""
+    import os, signal, sys
+    import pidcrl.train as t
+    from pidcrl.cli import main
+    run_dir, stop_at, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+    write_rows = t.append_rows
+    def write_and_maybe_stop(path, rows, *, mode="a"):
+        rows = list(rows)
+        write_rows(path, rows, mode=mode)
+        if path.name == "eval.csv" and rows and rows[-1][0] == stop_at:
+            os.kill(os.getpid(), signal.SIGTERM)  # `kill PID` mid-run
+    t.append_rows = write_and_maybe_stop
+    sys.exit(main(["train", "--out", run_dir, "--no-progress", *[a for o in overrides for a in ("--set", o)]]))
+""")
+
+
+def test_sigterm_unwinds_the_run_frees_its_directory_and_resume_finishes_it(tmp_path):
+    """``kill PID`` on ``pidcrl train``: the run stops as on Ctrl-C (exit 130, one line naming the
+    fix, no traceback), its lock goes, and ``--resume`` continues it from its last checkpoint."""
+    from pidcrl.run_state import LOCK, lock_holder
+
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-c", TERMER, str(run), "500", *RUN], capture_output=True, text=True,
+                          cwd=ROOT)
+    assert proc.returncode == 130, proc.stderr[-2000:]
+    assert "interrupted: a run stopped here keeps its last checkpoint" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (run / LOCK).exists() and lock_holder(run) is None
+    assert load_run_checkpoint(run)["step"] == 300 and not (run / "summary.json").exists()
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    steps = [line.split(",")[0] for line in (run / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == [str(s) for s in range(100, 1000, 100)]
+    assert json.loads((run / "summary.json").read_text())["stopped"] == "step budget"
+
+
+def test_sigterm_as_interrupt_only_in_the_main_thread_and_restores_the_default():
+    import threading
+    import time
+
+    from pidcrl.run_state import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, signal.SIG_IGN)
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises at once
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    seen = []
+
+    def elsewhere():
+        with sigterm_as_interrupt():
+            seen.append(signal.getsignal(signal.SIGTERM))
+
+    t = threading.Thread(target=elsewhere)
+    t.start()
+    t.join()
+    assert seen == [signal.SIG_DFL]
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a handler the caller set is kept
+    try:
+        with sigterm_as_interrupt():
+            assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 # the meta-NML classifier's parameters and optimiser state carry over between OUTPACE refreshes
 CLASSIFIERS = {"kernel": [], "meta_nml": ["outpace.classifier=meta_nml", "outpace.nml_hidden=16,16", "outpace.nml_epochs=8"]}
 
@@ -347,6 +413,25 @@ def test_bad_checkpoints_and_datasets_are_refused(tmp_path):
     with pytest.raises(DatasetError, match="schema version 99.*re-record"):
         load_trajectories(tmp_path / "d")
     assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("phase, handled", [("none", True), ("sweep", False)])
+def test_a_recipe_phase_stops_on_sigterm_with_the_resume_hint(phase, handled, tmp_path, capsys, monkeypatch):
+    """A recipe's phases take SIGTERM as Ctrl-C (exit 130 with the hint); a sweep's parent keeps
+    the default action (unwinding it would wait for its workers' runs)."""
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import point_umaze
+    import pidcrl.recipe
+
+    def stopped(*args, **kwargs):
+        assert (signal.getsignal(signal.SIGTERM) != signal.SIG_DFL) == handled
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pidcrl.recipe, "_run_phase", stopped)
+    with pytest.raises(SystemExit) as stop:
+        pidcrl.recipe.run_recipe(point_umaze.RECIPE, [phase, "--out", str(tmp_path), "--no-progress"])
+    assert stop.value.code == 130 and "continue it with the same command and --resume" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
 
 
 def test_recipe_resume_continues_an_interrupted_run(tmp_path, capsys):
