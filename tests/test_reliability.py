@@ -59,19 +59,19 @@ def curves(run: Path) -> dict:
             "dataset": (run / "dataset" / "episodes.bin").read_bytes(), "logs": logs}
 
 
-KILLER = textwrap.dedent("""
+STOPPER = textwrap.dedent("""
     import os, signal, sys
     import pidcrl.train as t
-    from pidcrl.config import TrainConfig, apply_overrides
-    run_dir, kill_at, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+    from pidcrl.cli import main
+    run_dir, stop_at, sig, overrides = sys.argv[1], int(sys.argv[2]), getattr(signal, sys.argv[3]), sys.argv[4:]
     write_rows = t.append_rows
-    def write_and_maybe_die(path, rows, *, mode="a"):
+    def write_and_maybe_stop(path, rows, *, mode="a"):
         rows = list(rows)
         write_rows(path, rows, mode=mode)
-        if path.name == "eval.csv" and rows and rows[-1][0] == kill_at:
-            os.kill(os.getpid(), signal.SIGKILL)  # mid-run, after rows the checkpoint does not hold
-    t.append_rows = write_and_maybe_die
-    t.train(apply_overrides(TrainConfig(), overrides), run_dir, progress=False)
+        if path.name == "eval.csv" and rows and rows[-1][0] == stop_at:
+            os.kill(os.getpid(), sig)  # mid-run, after rows the checkpoint does not hold
+    t.append_rows = write_and_maybe_stop
+    sys.exit(main(["train", "--out", run_dir, "--no-progress", *[a for o in overrides for a in ("--set", o)]]))
 """)
 
 
@@ -80,8 +80,8 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     train(run_config(), reference, progress=False)
 
     killed = tmp_path / "killed"
-    proc = subprocess.run([sys.executable, "-c", KILLER, str(killed), "500", *RUN], capture_output=True, text=True,
-                          cwd=ROOT)
+    proc = subprocess.run([sys.executable, "-c", STOPPER, str(killed), "500", "SIGKILL", *RUN], capture_output=True,
+                          text=True, cwd=ROOT)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert load_run_checkpoint(killed)["step"] == 300
     assert "500," in (killed / "eval.csv").read_text()  # rows past the checkpoint were written...
@@ -95,30 +95,14 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     assert load_trajectories(killed / "dataset").batch_size == (9,)
 
 
-TERMER = textwrap.dedent("""
-    import os, signal, sys
-    import pidcrl.train as t
-    from pidcrl.cli import main
-    run_dir, stop_at, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-    write_rows = t.append_rows
-    def write_and_maybe_stop(path, rows, *, mode="a"):
-        rows = list(rows)
-        write_rows(path, rows, mode=mode)
-        if path.name == "eval.csv" and rows and rows[-1][0] == stop_at:
-            os.kill(os.getpid(), signal.SIGTERM)  # `kill PID` mid-run
-    t.append_rows = write_and_maybe_stop
-    sys.exit(main(["train", "--out", run_dir, "--no-progress", *[a for o in overrides for a in ("--set", o)]]))
-""")
-
-
 def test_sigterm_unwinds_the_run_frees_its_directory_and_resume_finishes_it(tmp_path):
     """``kill PID`` on ``pidcrl train``: the run stops as on Ctrl-C (exit 130, one line naming the
     fix, no traceback), its lock goes, and ``--resume`` continues it from its last checkpoint."""
     from pidcrl.run_state import LOCK, lock_holder
 
     run = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-c", TERMER, str(run), "500", *RUN], capture_output=True, text=True,
-                          cwd=ROOT)
+    proc = subprocess.run([sys.executable, "-c", STOPPER, str(run), "500", "SIGTERM", *RUN], capture_output=True,
+                          text=True, cwd=ROOT)
     assert proc.returncode == 130, proc.stderr[-2000:]
     assert "interrupted: a run stopped here keeps its last checkpoint" in proc.stderr
     assert "Traceback" not in proc.stderr
