@@ -1,6 +1,7 @@
 """Where one PIDCRL inpainting call goes (k candidates of one episode), and what a faster UNet layout buys.
 
     python benchmarks/palette_latency.py [--maze PointUMaze] [--k 8] [--repeats 30] [--threads 1] [--model NAME=PATH ...]
+                                         [--batch 2 4 ...]
 
 On held-out episodes of the maze's shipped teacher recording, with the maze's shipped Palette
 model and its own sampler settings, one torch thread by default (the overlapped loop gives the
@@ -10,7 +11,9 @@ selector over the candidates; then the whole call with the UNet in ``channels_la
 format, in fp32 where the default samples under native bf16 autocast, and, where it compiles,
 under ``torch.compile`` (inference only), each checked to give the
 same candidates' validity and nearly the same goals as the default (the candidate-quality check).
-With ``--model``, other models of the maze (UNet variants) are timed beside the shipped one.
+With ``--model``, other models of the maze (UNet variants) are timed beside the shipped one. With
+``--batch B ...``, one call on B episodes (what the curriculum makes when ``num_envs = B``: one
+UNet batch of B x k images) is timed against B calls of one episode each, in alternating rounds.
 """
 
 from __future__ import annotations
@@ -56,6 +59,8 @@ def main() -> None:
     p.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
                    help="another palette.pt of the maze (a UNet variant) to time beside the shipped one, "
                         "in alternating rounds (repeatable); its candidate quality is `pidcrl palette eval`'s")
+    p.add_argument("--batch", type=int, nargs="+", default=[], metavar="B",
+                   help="time one call on B episodes against B one-episode calls (repeatable sizes)")
     args = p.parse_args()
     print(describe())  # every figure below is of this CPU
     torch.set_num_threads(args.threads)
@@ -129,6 +134,8 @@ def main() -> None:
 
     if args.model:
         time_models(palette, heat, spec, args)
+    if args.batch:
+        time_batching(palette, held["positions"], args)
 
 
 def time_models(palette, heat, spec, args) -> None:
@@ -155,6 +162,33 @@ def time_models(palette, heat, spec, args) -> None:
         print(f"| {name} | {u.base_channels} x {'-'.join(map(str, u.channel_mult))}, groups {u.groups} | "
               f"{sum(q.numel() for q in pal.network.parameters()):,} | {ms[name]:.1f} "
               f"({', '.join(f'{x:.1f}' for x in rounds[name])}) | {ms['shipped'] / ms[name]:.2f}x |", flush=True)
+
+
+def time_batching(palette, positions, args) -> None:
+    """One ``propose`` on B held-out episodes against B one-episode calls on the same episodes,
+    in three alternating rounds; the figures are the medians of the rounds, per episode."""
+    print("\n| episodes a call (B) | B calls of 1 (ms per episode; rounds) | 1 call of B (ms per episode; rounds) | batched vs separate |")
+    print("|---|---|---|---|")
+    for b in args.batch:
+        if not 1 <= b <= positions.shape[0]:
+            raise SystemExit(f"--batch {b}: wants 1 to {positions.shape[0]} (the held-out episodes)")
+        heats = palette.heatmaps(positions[:b])
+        gen = torch.Generator().manual_seed(0)
+
+        def separate():
+            for i in range(b):
+                palette.propose(heats[i:i + 1], k=args.k, generator=gen)
+
+        def together():
+            palette.propose(heats, k=args.k, generator=gen)
+
+        rounds = {"separate": [], "together": []}
+        for _ in range(3):
+            for name, fn in (("separate", separate), ("together", together)):
+                rounds[name].append(median_ms(fn, max(args.repeats // 3, 5)) / b)
+        sep, tog = (sorted(rounds[n])[1] for n in ("separate", "together"))
+        print(f"| {b} | {sep:.1f} ({', '.join(f'{x:.1f}' for x in rounds['separate'])}) | "
+              f"{tog:.1f} ({', '.join(f'{x:.1f}' for x in rounds['together'])}) | {sep / tog:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":
