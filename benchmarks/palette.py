@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from pidcrl.palette import SamplerConfig, load_palette
+from pidcrl.palette import load_palette
 from pidcrl.palette.evaluate import evaluate_palette, held_out_episodes
 from pidcrl.hardware import describe
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.data import HERReplayBuffer, LazyTensorStorage
 from torchrl.data.replay_buffers.her import _resolve_cursor
 from torchrl.envs import EnvBase

@@ -7,7 +7,7 @@ import torch
 
 from pidcrl.cli import main
 from pidcrl.dataset import TrajectoryRecorder, load_trajectories
-from pidcrl.image import MarkerStatus, draw_goal, draw_heatmap, make_masks, non_white
+from pidcrl.image import MarkerStatus, draw_heatmap, make_masks, non_white
 from pidcrl.mazes import MAZES
 from pidcrl.overrides import ConfigError, apply_overrides
 from pidcrl.palette import (

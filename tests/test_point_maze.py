@@ -19,7 +19,7 @@ def test_scripted_controller_reaches_final_goal(maze):
     env = gym.make(f"pidcrl/{maze.name}-v0")
     obs, _ = env.reset(seed=0)
     waypoints = list(bfs_waypoints(maze))
-    for t in range(maze.horizon):
+    for _ in range(maze.horizon):
         while len(waypoints) > 1 and np.linalg.norm(obs["achieved_goal"] - waypoints[0]) < 0.3:
             waypoints.pop(0)
         obs, reward, terminated, truncated, info = env.step(scripted_action(obs["observation"], waypoints[0]))
@@ -96,7 +96,7 @@ def test_reset_goal_option_and_errors():
 def test_vector_env_partial_reset_and_truncation():
     env = PointMazeVectorEnv("PointUMaze", num_envs=3)
     env.reset(seed=0)
-    for t in range(100):
+    for _ in range(100):
         _, _, terminated, truncated, _ = env.step(np.tile([[1.0, 0.1]], (3, 1)))
     assert truncated.all() and not terminated.any()
     before = env.sim.pos.copy()

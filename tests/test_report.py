@@ -2,7 +2,7 @@ import csv
 
 from pidcrl.cli import main
 from pidcrl.mazes import get_maze
-from pidcrl.report import find_runs, plot_curriculum_goals, steps_to_success, write_report
+from pidcrl.report import find_runs, plot_curriculum_goals, steps_to_success
 from pidcrl.train import CURRICULUM_COLUMNS, EVAL_COLUMNS
 
 

@@ -9,7 +9,6 @@ a checkpoint cannot be used with a different image language by accident.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
