@@ -49,6 +49,16 @@ def median_ms(fn, repeats: int) -> float:
     return 1000 * sorted(times)[len(times) // 2]
 
 
+def alternating_rounds(fns: dict, repeats: int) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """Each of ``fns`` timed in three alternating rounds (so that a change in the machine's load
+    falls on all of them alike): the median of its rounds, and the rounds, in ms."""
+    rounds = {name: [] for name in fns}
+    for _ in range(3):
+        for name, fn in fns.items():
+            rounds[name].append(median_ms(fn, max(repeats // 3, 5)))
+    return {name: sorted(r)[1] for name, r in rounds.items()}, rounds
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--maze", default="PointUMaze")
@@ -60,7 +70,7 @@ def main() -> None:
                    help="another palette.pt of the maze (a UNet variant) to time beside the shipped one, "
                         "in alternating rounds (repeatable); its candidate quality is `pidcrl palette eval`'s")
     p.add_argument("--batch", type=int, nargs="+", default=[], metavar="B",
-                   help="time one call on B episodes against B one-episode calls (repeatable sizes)")
+                   help="time one call on B episodes against B one-episode calls (one or more sizes)")
     args = p.parse_args()
     print(describe())  # every figure below is of this CPU
     torch.set_num_threads(args.threads)
@@ -139,8 +149,7 @@ def main() -> None:
 
 
 def time_models(palette, heat, spec, args) -> None:
-    """The whole call of each ``--model`` beside the shipped model's, in three alternating rounds
-    (so that a change in the machine's load falls on all of them alike); the median of the rounds."""
+    """The whole call of each ``--model`` beside the shipped model's (:func:`alternating_rounds`)."""
     models = {"shipped": palette}
     for item in args.model:
         name, sep, path = item.partition("=")
@@ -150,12 +159,11 @@ def time_models(palette, heat, spec, args) -> None:
         if models[name].geometry.shape != palette.geometry.shape:
             raise SystemExit(f"{path} draws {models[name].geometry.shape} images, the shipped model "
                              f"{palette.geometry.shape}: time models of one maze and resolution")
-    rounds = {name: [] for name in models}
-    for _ in range(3):
-        for name, pal in models.items():
-            gen = torch.Generator().manual_seed(0)
-            rounds[name].append(median_ms(lambda: pal.propose(heat, k=args.k, generator=gen), max(args.repeats // 3, 5)))
-    ms = {name: sorted(r)[1] for name, r in rounds.items()}
+    def call(pal):
+        gen = torch.Generator().manual_seed(0)
+        return lambda: pal.propose(heat, k=args.k, generator=gen)
+
+    ms, rounds = alternating_rounds({name: call(pal) for name, pal in models.items()}, args.repeats)
     print("\n| model | UNet | parameters | whole propose() (ms; rounds) | vs shipped |\n|---|---|---|---|---|")
     for name, pal in models.items():
         u = pal.config.unet
@@ -165,8 +173,8 @@ def time_models(palette, heat, spec, args) -> None:
 
 
 def time_batching(palette, positions, args) -> None:
-    """One ``propose`` on B held-out episodes against B one-episode calls on the same episodes,
-    in three alternating rounds; the figures are the medians of the rounds, per episode."""
+    """One ``propose`` on B held-out episodes against B one-episode calls on the same episodes
+    (:func:`alternating_rounds`), per episode."""
     print("\n| episodes a call (B) | B calls of 1 (ms per episode; rounds) | 1 call of B (ms per episode; rounds) | batched vs separate |")
     print("|---|---|---|---|")
     for b in args.batch:
@@ -182,13 +190,11 @@ def time_batching(palette, positions, args) -> None:
         def together():
             palette.propose(heats, k=args.k, generator=gen)
 
-        rounds = {"separate": [], "together": []}
-        for _ in range(3):
-            for name, fn in (("separate", separate), ("together", together)):
-                rounds[name].append(median_ms(fn, max(args.repeats // 3, 5)) / b)
-        sep, tog = (sorted(rounds[n])[1] for n in ("separate", "together"))
-        print(f"| {b} | {sep:.1f} ({', '.join(f'{x:.1f}' for x in rounds['separate'])}) | "
-              f"{tog:.1f} ({', '.join(f'{x:.1f}' for x in rounds['together'])}) | {sep / tog:.2f}x |", flush=True)
+        ms, rounds = alternating_rounds({"separate": separate, "together": together}, args.repeats)
+        per = {name: [x / b for x in r] for name, r in rounds.items()}
+        sep, tog = ms["separate"] / b, ms["together"] / b
+        print(f"| {b} | {sep:.1f} ({', '.join(f'{x:.1f}' for x in per['separate'])}) | "
+              f"{tog:.1f} ({', '.join(f'{x:.1f}' for x in per['together'])}) | {sep / tog:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":
