@@ -78,6 +78,9 @@ def main() -> None:
     spec = get_maze(args.maze)
     palette = load_palette(shipped_checkpoint(spec), spec)
     held = held_out_episodes(palette, ROOT / "data" / "teacher" / f"{spec.name}-outpace-seed0")
+    for b in args.batch:  # before any timing, so that a bad size fails at once
+        if not 1 <= b <= held["positions"].shape[0]:
+            raise SystemExit(f"--batch {b}: wants 1 to {held['positions'].shape[0]} (the held-out episodes)")
     positions = held["positions"][:1]
     heat = palette.heatmaps(positions)
     s = palette.config.sampling
@@ -159,6 +162,7 @@ def time_models(palette, heat, spec, args) -> None:
         if models[name].geometry.shape != palette.geometry.shape:
             raise SystemExit(f"{path} draws {models[name].geometry.shape} images, the shipped model "
                              f"{palette.geometry.shape}: time models of one maze and resolution")
+
     def call(pal):
         gen = torch.Generator().manual_seed(0)
         return lambda: pal.propose(heat, k=args.k, generator=gen)
@@ -178,8 +182,6 @@ def time_batching(palette, positions, args) -> None:
     print("\n| episodes a call (B) | B calls of 1 (ms per episode; rounds) | 1 call of B (ms per episode; rounds) | batched vs separate |")
     print("|---|---|---|---|")
     for b in args.batch:
-        if not 1 <= b <= positions.shape[0]:
-            raise SystemExit(f"--batch {b}: wants 1 to {positions.shape[0]} (the held-out episodes)")
         heats = palette.heatmaps(positions[:b])
         gen = torch.Generator().manual_seed(0)
 
