@@ -52,7 +52,7 @@ def _run(base: TrainConfig, args: argparse.Namespace) -> list[Path]:
     # every seed's config is checked before the first run starts
     cfgs = [apply_overrides(TrainConfig.from_dict(base.to_dict()), overrides + [f"seed={seed}"]).validate()
             for seed in seeds]
-    for seed, cfg in zip(seeds, cfgs):
+    for seed, cfg in zip(seeds, cfgs, strict=True):
         if args.out is None:
             run_dir = default_run_dir(cfg)
         else:

@@ -112,7 +112,7 @@ def _rank_correlation(scores: np.ndarray, progress: np.ndarray, valid: np.ndarra
     from scipy.stats import spearmanr
 
     rhos = []
-    for s, p, v in zip(scores, progress, valid):
+    for s, p, v in zip(scores, progress, valid, strict=True):
         v = v & np.isfinite(s)
         if v.sum() >= 3 and np.ptp(p[v]) > 0 and np.ptp(s[v]) > 0:
             rhos.append(spearmanr(s[v], p[v]).statistic)
@@ -196,7 +196,7 @@ def diagnose_selection(run_dir: str | Path, *, episodes: int = 50, seed: int = 0
                 scores = probs = torch.full(valid.shape, torch.nan)
             rows.append((torch.where(valid[:, None], goals, torch.nan).numpy(), valid.numpy(), scores.numpy(),
                          probs.numpy(), td["curriculum_goal"][0].double().numpy()))
-    goals, valid, scores, probs, chosen = (np.stack(c) for c in zip(*rows))
+    goals, valid, scores, probs, chosen = (np.stack(c) for c in zip(*rows, strict=True))
     positions = eps["next", "achieved_goal"].double().numpy()  # [E, T, 2]
     episode_goals = eps["desired_goal"][:, 0].double().numpy()  # the curriculum goal each episode began with
     progress = np.where(valid, spec.path_progress(np.nan_to_num(goals).astype(np.float64)), np.nan)
@@ -275,7 +275,7 @@ def _plot(d: SelectionDiagnosis, path: Path, *, panels: int) -> Path:
     n = min(panels, len(d.frontier))
     xmin, xmax, ymin, ymax = spec.extent
     fig, axes = plt.subplots(1, n, figsize=(2.8 * n, 2.8 * (ymax - ymin) / (xmax - xmin) + 0.7), dpi=120, squeeze=False)
-    for ax, e in zip(axes[0], range(len(d.frontier) - n, len(d.frontier))):
+    for ax, e in zip(axes[0], range(len(d.frontier) - n, len(d.frontier)), strict=True):
         v = d.valid[e]
         p = np.nan_to_num(d.probs[e], nan=1.0 / max(1, v.sum()))
         plot_maze(ax, spec, goals=d.goals[e][v], goal_kwargs={"c": "tab:blue", "marker": "o",

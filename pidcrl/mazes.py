@@ -204,7 +204,7 @@ class MazeSpec:
         h = self.cell_size / 2
         rows, cols = self.shape
         segs = []
-        for i, j in zip(*np.nonzero(self._walls)):
+        for i, j in zip(*np.nonzero(self._walls), strict=True):
             cx, cy = self.cell_center(i, j)
             # (d_row, d_col) neighbour -> outward normal in world (x right, y up)
             for di, dj, nx, ny in ((0, 1, 1, 0), (0, -1, -1, 0), (-1, 0, 0, 1), (1, 0, 0, -1)):

@@ -47,7 +47,8 @@ class InputScaler(nn.Module):
 def position_scaler(spec: MazeSpec) -> InputScaler:
     """Maps the maze's goal bounds to ``[-1, 1]^2``."""
     lo, hi = spec.goal_low, spec.goal_high
-    return InputScaler([(a + b) / 2 for a, b in zip(lo, hi)], [(b - a) / 2 for a, b in zip(lo, hi)])
+    pairs = list(zip(lo, hi, strict=True))
+    return InputScaler([(a + b) / 2 for a, b in pairs], [(b - a) / 2 for a, b in pairs])
 
 
 def observation_scaler(spec: MazeSpec) -> InputScaler:
@@ -79,7 +80,7 @@ class GoalConditionedMLP(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([s(x) for s, x in zip(self.scalers, inputs)], dim=-1))
+        return self.net(torch.cat([s(x) for s, x in zip(self.scalers, inputs, strict=True)], dim=-1))
 
 
 class BoundedLogStdNormalParams(nn.Module):

@@ -147,7 +147,7 @@ def _rl_phase(recipe: Recipe, args, root: Path, curriculum: str, folder: str | N
             for seed in seeds]
     if stock_trainer:
         cfgs = [sac_trainer_config(cfg) for cfg in cfgs]
-    for seed, cfg in zip(seeds, cfgs):
+    for seed, cfg in zip(seeds, cfgs, strict=True):
         # a run is filed by its curriculum (also one set with --set curriculum=...), PIDCRL's by its
         # selector: pidcrl-<selector>/seed<n>; through torchrl's SACTrainer: trainer-pidcrl-<selector>/seed<n>
         run_dir = root / (folder or f"{'trainer-' if stock_trainer else ''}{run_folder(cfg)}") / f"seed{seed}"

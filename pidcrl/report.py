@@ -6,6 +6,7 @@ the training loop uses as well; this module sits above the loop and reads its ru
 from __future__ import annotations
 
 import glob
+import itertools
 import json
 from pathlib import Path
 from typing import Sequence
@@ -159,11 +160,11 @@ def goal_window_table(runs: dict[str, Sequence[Path]], *, window: int | None = N
              "the share of the episodes' goals the agent reached / how far along the maze from the start to the final "
              "goal they lie on average (0 % in the start's cell, 100 % in the goal's); "
              "in brackets the number of seeds where not all of them last into the window:", "",
-             "| method | " + " | ".join(f"{steps_k(a)}-{steps_k(b)}" for a, b in zip(edges, edges[1:])) + " |",
+             "| method | " + " | ".join(f"{steps_k(a)}-{steps_k(b)}" for a, b in itertools.pairwise(edges)) + " |",
              "|---|" + "---|" * n]
     for label, seeds in per_label.items():
         cells = []
-        for a, b in zip(edges, edges[1:]):
+        for a, b in itertools.pairwise(edges):
             reached, progress = [], []
             for steps, hit, p in seeds:
                 sel = (steps > a) & (steps <= b)
@@ -222,7 +223,7 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
             steps = f"- ({len(s['reached'])} of {len(paths)} seeds reach it)"
         else:
             steps = "-"
-        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, s["hits"]))
+        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, s["hits"], strict=True))
         final = f"{np.mean(s['final']):.2f}" if s["final"] else "-"
         wall = f"{np.mean(s['wall']):,.0f}" if s["wall"] else "-"
         share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"

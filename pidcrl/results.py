@@ -220,7 +220,7 @@ def table1(manifest: Manifest) -> str:
         else:
             measured = _steps(reached[0]) if reached else "-"
         measured += f" ({len(reached)} / {len(hits)})"
-        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, hits))
+        per_seed = ", ".join(seed_cell(p, h) for p, h in zip(paths, hits, strict=True))
         lines.append(f"| {row['maze']} | {row['label']} | {c.id} | {measured} | {per_seed} | {paper} |")
     return "\n".join(lines)
 

@@ -55,7 +55,7 @@ def curriculum_rows(step: int, goals: torch.Tensor, reached: torch.Tensor) -> li
     """The ``curriculum.csv`` rows (:data:`CURRICULUM_COLUMNS`) of one batch of episodes: each
     episode's goal ``[B, 2]`` and whether it was reached ``[B]``, at the step after the batch."""
     return [[step, i, round(float(g[0]), 4), round(float(g[1]), 4), int(ok)]
-            for i, (g, ok) in enumerate(zip(goals, reached))]
+            for i, (g, ok) in enumerate(zip(goals, reached, strict=True))]
 
 
 def solved_reason(evaluations: int) -> str:

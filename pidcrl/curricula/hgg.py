@@ -151,7 +151,7 @@ class HGG(Curriculum):
         obs = observations[:, None].expand(*states.shape[:2], observations.shape[-1]).reshape(-1, observations.shape[-1])
         flat = states.reshape(-1, 2)
         v = torch.cat([policy_value(loss, o, g) for o, g in zip(obs.split(self.config.value_chunk),
-                                                                 flat.split(self.config.value_chunk))])
+                                                                 flat.split(self.config.value_chunk), strict=True)])
         return v.clamp(-1 / (1 - gamma), 0).reshape(states.shape[:2])
 
     def refresh(self, networks: AgentNetworks | None) -> torch.Tensor:
@@ -198,7 +198,7 @@ class HGG(Curriculum):
         positions = episode_positions(episodes).detach()
         first_obs = episodes.get("observation")[:, 0].detach().clone()  # (a view would keep the whole batch)
         moved = (positions[:, -1] - positions[:, 0]).norm(dim=-1) > self.config.min_move
-        self.pool.extend(zip(positions[moved].unbind(0), first_obs[moved].unbind(0)))
+        self.pool.extend(zip(positions[moved].unbind(0), first_obs[moved].unbind(0), strict=True))
         return self._take(positions.shape[0], networks)
 
     def stats(self) -> dict[str, float]:

@@ -29,7 +29,7 @@ def maze_xml(spec: MazeSpec, *, width: int = 480, height: int = 480) -> str:
     # distance at which the vertical field of view covers the map (the renderer's aspect covers x)
     z = max(half_h, half_w * height / width) / math.tan(math.radians(fovy / 2)) + _WALL_HEIGHT
     walls = []
-    for k, (i, j) in enumerate(zip(*spec.walls.nonzero())):
+    for k, (i, j) in enumerate(zip(*spec.walls.nonzero(), strict=True)):
         x, y = spec.cell_center(i, j)
         walls.append(
             f'<geom name="wall_{k}" type="box" pos="{x:g} {y:g} {_WALL_HEIGHT / 2:g}" '

@@ -121,7 +121,7 @@ class _Inputs:
 
     def __call__(self, *inputs: torch.Tensor) -> list[torch.Tensor]:
         """The scaled ``inputs`` (the first ``len(inputs)`` of the network's)."""
-        return [x if c is None else (x - c[0]) * c[1] for c, x in zip(self.consts, inputs)]
+        return [x if c is None else (x - c[0]) * c[1] for c, x in zip(self.consts, inputs, strict=False)]
 
 
 def _linear_layers(params: TensorDictBase, mlp: GoalConditionedMLP) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -296,7 +296,7 @@ class FastSACUpdate:
         # foreach call instead of a TensorDict walk
         pairs = [(src, target_updater._targets.get(("target_" + key[0], *key[1:])))
                  for key, src in target_updater._sources.items(True, True)]
-        self._soft_sources, self._soft_targets = map(list, zip(*pairs))
+        self._soft_sources, self._soft_targets = map(list, zip(*pairs, strict=True))
         self._soft_weight = 1 - target_updater.eps
 
     # -- networks ---------------------------------------------------------------------------

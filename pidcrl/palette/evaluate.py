@@ -172,7 +172,7 @@ def save_palette_grid(
         for a in row:
             a.set_xticks([])
             a.set_yticks([])
-    for a, title in zip(axes[0], ["input", "mask"] + [f"out {j}" for j in range(k)] + ["candidates"]):
+    for a, title in zip(axes[0], ["input", "mask"] + [f"out {j}" for j in range(k)] + ["candidates"], strict=True):
         a.set_title(title, fontsize=7) if a.get_title() == "" else a.set_title(f"{title}\n{a.get_title()}", fontsize=6)
     fig.tight_layout()
     return save_figure(fig, path)

@@ -205,7 +205,7 @@ def train_palette(
                 decay = min(cfg.ema_decay, (1 + step) / (10 + step))
                 with torch.no_grad():
                     torch._foreach_lerp_(list(ema.parameters()), list(net.parameters()), 1 - decay)
-                    for b_ema, b in zip(ema.buffers(), net.buffers()):
+                    for b_ema, b in zip(ema.buffers(), net.buffers(), strict=True):
                         b_ema.copy_(b)
                 running = loss.item() if step == 1 else 0.98 * running + 0.02 * loss.item()
                 if bar is not None:

@@ -262,7 +262,7 @@ class PathMask(Transform):
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for in_key, out_key in zip(self.in_keys, self.out_keys):
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             src = observation_spec[in_key]
             shape = (*src.shape[:-3], self.k, 1, *src.shape[-2:])
             observation_spec[out_key] = Binary(shape=shape, dtype=torch.bool, device=src.device)
@@ -307,7 +307,7 @@ class MarkerRecovery(StatelessTransform):
         if images is None:
             return next_tensordict
         goals, valid, status = recover_markers(images, self.geometry, self.spec, **self.recover_kwargs)
-        for key, value in zip(self.out_keys, (goals, valid, status)):
+        for key, value in zip(self.out_keys, (goals, valid, status), strict=True):
             next_tensordict.set(key, value)
         return next_tensordict
 
