@@ -159,8 +159,10 @@ def test_sac_update_runs_and_changes_parameters():
     m1 = agent.update(rb.sample(32))  # critic-only step
     assert set(m0) == {"loss_qvalue", "loss_actor", "alpha", "entropy"} and set(m1) == {"loss_qvalue"}
     assert all(torch.isfinite(v) for v in m0.values())
-    assert any((a != b).any() for a, b in zip(actor_before, agent.loss.actor_network_params.values(True, True)))
-    assert any((a != b).any() for a, b in zip(q_before, agent.loss.qvalue_network_params.values(True, True)))
+    params = agent.loss.actor_network_params.values(True, True)
+    assert any((a != b).any() for a, b in zip(actor_before, params, strict=True))
+    params = agent.loss.qvalue_network_params.values(True, True)
+    assert any((a != b).any() for a, b in zip(q_before, params, strict=True))
 
 
 def _one_way_episodes(n=40, steps=40):
@@ -215,7 +217,7 @@ def test_training_batches_prepare_every_transition_as_a_per_batch_loop():
         mark_success_terminal(batch, spec.distance_threshold)
         expected.append(aim.reward(batch))
     assert len(got) == 6 and all(len(b) == 40 for b in got)
-    for a, b in zip(got, expected):
+    for a, b in zip(got, expected, strict=True):
         for key in ("desired_goal", ("next", "desired_goal"), ("next", "terminated"), ("next", "done"), "action"):
             torch.testing.assert_close(a[key], b[key], atol=0.0, rtol=0.0)
         torch.testing.assert_close(a["next", "reward"], b["next", "reward"], atol=1e-6, rtol=1e-6)

@@ -284,7 +284,7 @@ def test_outpace_state_dict_resumes_bit_for_bit(classifier):
     buf.seek(0)
     resumed = fresh()
     resumed.load_state_dict(torch.load(buf, weights_only=False))
-    for b, want in zip(batches[3:], expected[3:]):
+    for b, want in zip(batches[3:], expected[3:], strict=True):
         assert torch.equal(resumed.next_goals(b, nets), want)
     assert torch.equal(resumed.goal_set, reference.goal_set)
     if classifier == "meta_nml":

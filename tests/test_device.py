@@ -115,5 +115,5 @@ def test_palette_training_on_the_device(device, tmp_path):
             return
         auto = load_palette(train_palette(tiny_config(steps=20, batch_size=4, holdout_fraction=0.0), data,
                                           tmp_path / "auto", progress=False))
-        for a, b in zip(model.network.state_dict().values(), auto.network.state_dict().values()):
+        for a, b in zip(model.network.state_dict().values(), auto.network.state_dict().values(), strict=True):
             assert torch.equal(a, b)

@@ -232,20 +232,20 @@ def test_direct_fused_adam_step_is_the_optimizer_step():
     (pa, oa), (pb, ob) = setup(), setup()
     for step in range(4):
         grads = [torch.randn_like(p) for p in pa]
-        for p, q, g in zip(pa, pb, grads):
+        for p, q, g in zip(pa, pb, grads, strict=True):
             p.grad, q.grad = g.clone(), g.clone()
         oa.step()
         _adam_step(ob)  # the first call falls back on step(), which creates the state
-        for p, q in zip(pa, pb):
+        for p, q in zip(pa, pb, strict=True):
             torch.testing.assert_close(q, p, atol=0.0, rtol=0.0, msg=lambda m: f"step {step}: {m}")
     assert ob.state[pb[0]]["step"].item() == 4
     # a loaded state dict is followed (the state tensors are looked up at each call)
     ob.load_state_dict(copy.deepcopy(oa.state_dict()))
-    for p, q in zip(pa, pb):
+    for p, q in zip(pa, pb, strict=True):
         p.grad = q.grad = torch.ones_like(p)
     oa.step()
     _adam_step(ob)
-    for p, q in zip(pa, pb):
+    for p, q in zip(pa, pb, strict=True):
         torch.testing.assert_close(q, p, atol=0.0, rtol=0.0)
     # a parameter without a gradient: optimizer.step() skips it, and so does the fallback
     pb[1].grad = None

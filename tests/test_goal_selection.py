@@ -249,7 +249,7 @@ def test_score_selectors_in_compose_and_on_replay_buffer(cls):
     rb.extend(td)
     sample = rb.sample()
     rows = (sample["candidate_valid"].all(-1)).tolist()
-    for goal, full in zip(sample["curriculum_goal"].tolist(), rows):
+    for goal, full in zip(sample["curriculum_goal"].tolist(), rows, strict=True):
         assert goal == ([9.0, 8.0] if full else [8.0, 1.0])
 
 

@@ -408,7 +408,7 @@ def test_resume_equals_uninterrupted_and_refusals(tmp_path):
     train_palette(half, data, tmp_path / "half", progress=False)
     (tmp_path / "half" / "config.json").write_text(json.dumps(cfg.to_dict()))
     resumed = load_palette(train_palette(cfg, data, tmp_path / "half", resume=True, progress=False))
-    for a, b in zip(full.network.state_dict().values(), resumed.network.state_dict().values()):
+    for a, b in zip(full.network.state_dict().values(), resumed.network.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b)
     rows = [r.split(",")[0] for r in (tmp_path / "half" / "train_log.csv").read_text().splitlines()[1:]]
     assert rows == ["50", "60"]

@@ -218,7 +218,8 @@ def test_first_success_and_the_bf16_warning(runs, tmp_path, monkeypatch):
     shutil.copytree(runs / "left", tmp_path / "left")
     rows = (tmp_path / "left" / "eval.csv").read_text().splitlines()
     header = rows[0].split(",")
-    solved = [",".join("1.0" if name == "success_rate" else value for name, value in zip(header, row.split(",")))
+    solved = [",".join("1.0" if name == "success_rate" else value
+                       for name, value in zip(header, row.split(","), strict=True))
               for row in rows[2:]]  # every evaluation from the second on at success 1.0
     (tmp_path / "left" / "eval.csv").write_text("\n".join([rows[0], rows[1], *solved]) + "\n")
     config = json.loads((tmp_path / "left" / "config.json").read_text())

@@ -42,7 +42,7 @@ def test_tiny_training_run_writes_a_run_directory(tmp_path):
     spec, cfg = get_maze("PointUMaze"), tiny_config()
     eval_env = make_env(spec, num_envs=cfg.eval_episodes, continuing_task=False, seed=cfg.seed + 10_000)
     reached = {r["step"]: float(r["reached"]) for r in _rows(tmp_path / "run" / "curriculum.csv")}
-    for row, name in zip(rows, ("checkpoint.prev.pt", "checkpoint.pt")):
+    for row, name in zip(rows, ("checkpoint.prev.pt", "checkpoint.pt"), strict=True):
         agent = make_sac_agent(make_env(spec), spec, cfg.agent)
         agent.loss.load_state_dict(load_checkpoint(tmp_path / "run" / name)["sac_loss"])
         expected = evaluate(eval_env, agent.policy, max_steps=spec.horizon)

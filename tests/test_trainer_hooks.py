@@ -95,7 +95,7 @@ def test_aim_reward_replaces_the_sparse_one_in_the_loss_batch(spied_run):
     assert len(batches) == cfg.total_steps  # one update per collected step, from the first batch (its 200 random
     # frames are init_random_frames) on
     sparse = success_reward(SPEC)
-    for batch, reward in zip(batches, expected):
+    for batch, reward in zip(batches, expected, strict=True):
         torch.testing.assert_close(batch["next", "reward"], reward)
         assert not torch.equal(batch["next", "reward"], sparse(batch))  # the env's 0/1 reward is gone
         # the next goal is the transition's goal, and success (after HER relabelling) is terminal
