@@ -19,7 +19,7 @@ def test_scripted_controller_reaches_final_goal(maze):
     env = gym.make(f"pidcrl/{maze.name}-v0")
     obs, _ = env.reset(seed=0)
     waypoints = list(bfs_waypoints(maze))
-    for _ in range(maze.horizon):
+    for t in range(maze.horizon):
         while len(waypoints) > 1 and np.linalg.norm(obs["achieved_goal"] - waypoints[0]) < 0.3:
             waypoints.pop(0)
         obs, reward, terminated, truncated, info = env.step(scripted_action(obs["observation"], waypoints[0]))
