@@ -11,7 +11,7 @@ from typing import Sequence
 from pidcrl.checkpoint import CheckpointError
 from pidcrl.config import ConfigError, TrainConfig, apply_overrides
 
-__all__ = ["main", "default_run_dir"]
+__all__ = ["default_run_dir", "labelled", "main", "make_parser"]
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
@@ -114,8 +114,28 @@ def _sweep(args: argparse.Namespace) -> int:
     return 1 if result.failed else 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``pidcrl`` console script."""
+def labelled(items: Sequence[str]) -> dict[str, str]:
+    """Splits ``pidcrl report``'s ``LABEL=DIR`` (or ``LABEL=GLOB``) arguments at their last ``=``.
+
+    Args:
+        items: The arguments; one without ``=`` is labelled with its folder's name.
+
+    Returns:
+        The directories (comma-separated ones kept as given) or globs by label, in the given order.
+    """
+    out = {}
+    for item in items:
+        label, _, directory = item.rpartition("=") if "=" in item else (Path(item).name, "", item)
+        out[label] = directory
+    return out
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The ``pidcrl`` command line: one sub-command per phase (``train``, ``report``, ``results``, ...).
+
+    Returns:
+        The parser :func:`main` uses; tests parse the commands the documents quote with it.
+    """
     parser = argparse.ArgumentParser(prog="pidcrl", description="Palette inpainting diffusion curriculum RL")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -221,19 +241,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_pe.add_argument("--threads", type=int, help="torch threads (default: torch's; give 1 beside a training run, "
                       "whose busy core would stall a second thread)")
 
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``pidcrl`` console script."""
+    args = make_parser().parse_args(argv)
     try:
         if args.command == "palette":
             return _palette(args)
         if args.command == "report":
             from pidcrl.report import write_report
-
-            def labelled(items):
-                out = {}
-                for item in items:
-                    label, _, directory = item.rpartition("=") if "=" in item else (Path(item).name, "", item)
-                    out[label] = directory
-                return out
 
             print(f"wrote {write_report(labelled(args.runs), args.out, title=args.title, references=labelled(args.reference), compare=[tuple(c) for c in args.compare], goal_window=args.goal_window)}")
         elif args.command == "results":

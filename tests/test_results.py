@@ -3,11 +3,12 @@
 import csv
 import json
 import re
+import shlex
 from pathlib import Path
 
 import pytest
 
-from pidcrl.cli import main
+from pidcrl.cli import labelled, main, make_parser
 from pidcrl.results import ResultsError, load_manifest, table1, update_markdown
 from pidcrl.train import CURRICULUM_COLUMNS, EVAL_COLUMNS
 
@@ -145,25 +146,54 @@ def test_the_repository_manifest_covers_the_results_document():
         in table1(manifest)
 
 
+def _quoted_report_commands(text: str) -> list[list[str]]:
+    """Each ``pidcrl report`` command of the document's code blocks, as the shell would pass it:
+    continuation lines joined and the block's ``NAME=value`` variables expanded."""
+    commands = []
+    for block in re.findall(r"^```[a-z]*\n(.*?)^```[ \t]*$", text, re.MULTILINE | re.DOTALL):
+        if "pidcrl report" not in block:
+            continue
+        lines = block.replace("\\\n", " ").splitlines()
+        variables = dict(re.findall(r"^([A-Za-z_]\w*)=(\S+)\s*$", block, re.MULTILINE))
+        for line in lines:
+            if line.startswith("pidcrl report "):
+                for name in sorted(variables, key=len, reverse=True):
+                    line = line.replace(f"${name}", variables[name])
+                assert "$" not in line, f"docs/results.md: a variable is not set in its block: {line[:120]}"
+                commands.append(shlex.split(line, comments=True)[1:])
+    return commands
+
+
 def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
-    # the `pidcrl report` command quoted for each comparison names the manifest's labels, references,
-    # rank tests, --out, --title and --goal-window, so the two cannot drift apart
+    # the `pidcrl report` command quoted for each comparison, parsed by pidcrl's own command line,
+    # names the manifest's labels and run directories, references, rank tests, --out, --title and
+    # --goal-window, so the two cannot drift apart
     manifest = load_manifest(ROOT / "docs" / "results" / "manifest.toml")
-    text = (ROOT / "docs" / "results.md").read_text()
-    commands = re.findall(r"^pidcrl report .*?(?=^```)", text, re.MULTILINE | re.DOTALL)
+    commands = [make_parser().parse_args(argv) for argv in _quoted_report_commands((ROOT / "docs" / "results.md").read_text())]
+    assert commands and all(c.command == "report" for c in commands)
     for comparison in manifest.comparisons.values():
-        out = comparison.out.relative_to(ROOT).as_posix()
-        quoted = [c for c in commands if re.search(rf"--out {re.escape(out)}(\s|$)", c)]
-        assert len(quoted) == 1, f"docs/results.md should quote one `pidcrl report ... --out {out}`"
+        out = comparison.out.relative_to(ROOT)
+        quoted = [c for c in commands if c.out == out]
+        assert len(quoted) == 1, f"docs/results.md should quote one `pidcrl report ... --out {out.as_posix()}`"
         command = quoted[0]
-        labels = sorted(re.findall(r'"([^"=]+)=', command))
-        assert labels == sorted([*comparison.groups, *comparison.references]), comparison.id
-        for a, b in comparison.compare:
-            assert f'--compare "{a}" "{b}"' in command, (comparison.id, a, b)
-        assert command.count("--compare") == len(comparison.compare), comparison.id
-        assert f'--title "{comparison.title}"' in command, comparison.id
-        window = re.search(r"--goal-window (\d+)", command)
-        assert (int(window.group(1)) if window else None) == comparison.goal_window, comparison.id
+        runs = {label: [ROOT / d for d in dirs.split(",")] for label, dirs in labelled(command.runs).items()}
+        assert runs == comparison.groups, comparison.id
+        assert {label: str(ROOT / g) for label, g in labelled(command.reference).items()} == comparison.references, \
+            comparison.id
+        assert [tuple(pair) for pair in command.compare] == comparison.compare, comparison.id
+        assert command.title == comparison.title, comparison.id
+        assert command.goal_window == comparison.goal_window, comparison.id
+    assert len(commands) == len(manifest.comparisons), "docs/results.md quotes a report the manifest does not have"
+
+
+def test_quoted_commands_are_read_as_the_shell_reads_them():
+    text = ('```\nR=docs/runs\npidcrl report "A, b=$R/a" "C=$R/c,$R/c2" \\\n  --reference "D=x/*.csv" '
+            '--compare "A, b" "C" \\\n  --out out/x --title "T"   # a comment\n```\n')
+    (argv,) = _quoted_report_commands(text)
+    args = make_parser().parse_args(argv)
+    assert labelled(args.runs) == {"A, b": "docs/runs/a", "C": "docs/runs/c,docs/runs/c2"}
+    assert labelled(args.reference) == {"D": "x/*.csv"}
+    assert args.compare == [["A, b", "C"]] and args.out == Path("out/x") and args.title == "T"
 
 
 def test_a_comparison_sets_its_goal_window(tmp_path):
