@@ -160,7 +160,7 @@ def make_parser() -> argparse.ArgumentParser:
                           help="evaluation CSVs to draw dashed beside the runs, e.g. the reference implementation's: "
                           "'PIDCRL (reference)=docs/results/reference/nmaze__mean__*.csv' (repeatable)")
     p_report.add_argument("--compare", nargs=2, action="append", default=[], metavar=("LABEL_A", "LABEL_B"),
-                          help="rank-test two labels' steps to success 1.0 (Mann-Whitney U; repeatable)")
+                          help="rank-test two labels' steps to success 1.0 (Mann-Whitney U and log-rank; repeatable)")
     p_report.add_argument("--goal-window", type=int, default=None, metavar="STEPS",
                           help="width of the curriculum-goal table's step windows (default: the narrowest of "
                           "1k, 2k, 5k, 10k, ... that covers the longest run in at most 8 windows)")

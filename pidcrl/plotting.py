@@ -9,7 +9,7 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "plot_success_curves",
-           "plot_curriculum_goals"]
+           "plot_solved_share", "plot_curriculum_goals"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -199,6 +199,40 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     if ax.lines:
         ax.legend(loc="upper left", fontsize=8)
     return save_figure(fig, out)
+
+
+def plot_solved_share(curves: dict[str, dict[str, np.ndarray]], out: str | Path, *, title: str = "",
+                      dashed: Sequence[str] = (), max_step: float | None = None) -> Path:
+    """Step curves of the share of seeds that have reached success 1.0 by each step, one per group
+    (``step``, ``share`` and, where finite, a ``low``-``high`` band: what
+    :func:`pidcrl.report.solved_share` gives). Groups named in ``dashed`` are drawn dashed;
+    ``max_step`` limits the x axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    for label, c in curves.items():
+        line, = ax.step(c["step"], c["share"], where="post", label=label, linestyle="--" if label in dashed else "-")
+        band = np.isfinite(c["low"]) & np.isfinite(c["high"])
+        if band.sum() > 1:
+            ax.fill_between(c["step"], np.where(band, c["low"], np.nan), np.where(band, c["high"], np.nan), step="post",
+                            alpha=0.12 if label in dashed else 0.2, color=line.get_color())
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("share of seeds at success 1.0")
+    ax.set_ylim(-0.02, 1.02)
+    if max_step:
+        ax.set_xlim(0, max_step)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    if not ax.lines:
+        return save_figure(fig, out)
+    # the legend below the axis label, outside tight_layout's box (the curves rise across the whole plot)
+    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), fontsize=7, frameon=False)
+    legend.set_in_layout(False)
+    return save_figure(fig, out, bbox_inches="tight", bbox_extra_artists=[legend])
 
 
 def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, panels: int = 4,

@@ -14,10 +14,11 @@ from typing import Sequence
 import numpy as np
 
 from pidcrl.mazes import get_maze
-from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, read_csv_columns
+from pidcrl.plotting import plot_curriculum_goals, plot_solved_share, plot_success_curves, read_csv_columns
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "steps_to_success", "unfinished",
-           "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "goal_window_table", "write_report", "report_tables"]
+           "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "censored_steps", "logrank_test",
+           "solved_share", "goal_window_table", "write_report", "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
 # widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
@@ -102,6 +103,60 @@ def bootstrap_ci(values: Sequence[float], *, confidence: float = 0.95, seed: int
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def censored_steps(eval_csv: str | Path, *, level: float = 1.0) -> tuple[float, bool]:
+    """A run's steps to the first success ``>= level`` as survival data: ``(step, True)`` where it
+    got there, ``(last evaluated step, False)`` where it has not (right-censored: the run ended, or
+    has not ended yet, without it; 0 for an empty curve)."""
+    hit = steps_to_success(eval_csv, level=level)
+    if hit is not None:
+        return hit, True
+    cols = read_csv_columns(eval_csv)
+    return (float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0), False
+
+
+def _censored_data(runs: Sequence[tuple[float, bool]]):
+    from scipy.stats import CensoredData
+
+    return CensoredData(uncensored=[s for s, hit in runs if hit], right=[s for s, hit in runs if not hit])
+
+
+def logrank_test(a: Sequence[tuple[float, bool]], b: Sequence[tuple[float, bool]]) -> dict[str, float]:
+    """Two-sided log-rank test (``scipy.stats.logrank``) of two methods' steps to the first success
+    1.0, each seed given as :func:`censored_steps`: a seed without a success counts as one that has
+    not got there by its last evaluation, so unfinished seeds and runs of different lengths are
+    compared fairly. ``z`` > 0: the first method gets there sooner than the pooled hazard predicts.
+    ``z`` and ``p`` are NaN where neither method has a success."""
+    from scipy.stats import logrank
+
+    if not any(hit for _, hit in (*a, *b)):
+        return {"z": float("nan"), "p": float("nan"), "n_a": len(a), "n_b": len(b)}
+    res = logrank(_censored_data(a), _censored_data(b), alternative="two-sided")
+    return {"z": float(res.statistic), "p": float(res.pvalue), "n_a": len(a), "n_b": len(b)}
+
+
+def solved_share(runs: Sequence[tuple[float, bool]], *, confidence: float = 0.95) -> dict[str, np.ndarray]:
+    """The Kaplan-Meier estimate (``scipy.stats.ecdf`` on censored data) of the share of seeds that
+    have reached success 1.0 by each step, seeds given as :func:`censored_steps`, with its pointwise
+    ``confidence`` interval (log-log; NaN where the estimate has no variance). Returns ``step``,
+    ``share``, ``low`` and ``high``: a step function from step 0 (share 0) to the longest seed's
+    last evaluation, its value at ``step[i]`` holding until ``step[i + 1]``."""
+    import warnings
+
+    from scipy.stats import ecdf
+
+    end = max((s for s, _ in runs), default=0.0)
+    if not any(hit for _, hit in runs):
+        return {"step": np.array([0.0, end]), "share": np.zeros(2),
+                "low": np.full(2, np.nan), "high": np.full(2, np.nan)}
+    cdf = ecdf(_censored_data(runs)).cdf
+    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)  # "undefined at some observations": NaN there
+        ci = cdf.confidence_interval(confidence_level=confidence, method="log-log")
+    out = {"step": cdf.quantiles, "share": cdf.probabilities,
+           "low": ci.low.probabilities, "high": ci.high.probabilities}
+    return {k: np.concatenate([[0.0], v]).astype(np.float64) for k, v in out.items()}
+
+
 def rank_test(a: Sequence[float | None], b: Sequence[float | None]) -> dict[str, float]:
     """Two-sided Mann-Whitney U test (``scipy.stats.mannwhitneyu``) of two methods' steps to the
     first success 1.0 over independent seeds; a seed that never gets there (``None``) ranks after
@@ -112,6 +167,10 @@ def rank_test(a: Sequence[float | None], b: Sequence[float | None]) -> dict[str,
     y = [np.inf if v is None else v for v in b]
     res = mannwhitneyu(x, y, alternative="two-sided")
     return {"u": float(res.statistic), "p": float(res.pvalue), "n_a": len(x), "n_b": len(y)}
+
+
+def _p(p: float) -> str:
+    return f"{p:.3f}" if p >= 0.001 else "< 0.001"
 
 
 def steps_k(step: float) -> str:
@@ -181,16 +240,19 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
                  references: dict[str, str | Path | Sequence[str | Path]] | None = None,
                  compare: Sequence[tuple[str, str]] = (), goal_window: int | None = None) -> Path:
     """From run directories alone: ``success.png`` and ``final_distance.png`` (mean +- std over
-    seeds per group; the distance to the goal at the end of the test episodes), ``goals_<method>.png``
-    (the curriculum goals of each method's first seed on the maze, the paper's Fig. 5) and
-    ``report.md`` (steps to success 1.0 per seed and mean +- std, "-" where a seed never gets
-    there, as in the paper's Table I; final success; wall time; the share of it spent in the
-    curriculum). ``references`` (label -> CSV files or a glob of them, for example the reference
-    implementation's evaluation curves) are drawn dashed on the same axes, up to the longest of
-    this project's runs, and get rows of their own in the table. Each method's row has a 95 %
-    bootstrap interval of its mean steps (:func:`bootstrap_ci`, over the seeds that reach 1.0), and
-    each ``(a, b)`` pair of labels in ``compare`` a rank test (:func:`rank_test`); a table of the
-    curriculum goals per window of ``goal_window`` steps follows (:func:`goal_window_table`).
+    seeds per group; the distance to the goal at the end of the test episodes), ``solved.png``
+    (the share of seeds at success 1.0 by each step, Kaplan-Meier with 95 % bands:
+    :func:`solved_share`), ``goals_<method>.png`` (the curriculum goals of each method's first
+    seed on the maze, the paper's Fig. 5) and ``report.md`` (steps to success 1.0 per seed and
+    mean +- std, "-" where a seed never gets there, as in the paper's Table I; final success; wall
+    time; the share of it spent in the curriculum). ``references`` (label -> CSV files or a glob
+    of them, for example the reference implementation's evaluation curves) are drawn dashed on the
+    same axes, up to the longest of this project's runs, and get rows of their own in the table.
+    Each method's row has a 95 % bootstrap interval of its mean steps (:func:`bootstrap_ci`, over
+    the seeds that reach 1.0), and each ``(a, b)`` pair of labels in ``compare`` rank tests
+    (:func:`rank_test`, left out while a seed without a success is unfinished, and
+    :func:`logrank_test`); a table of the curriculum goals per window of ``goal_window`` steps
+    follows (:func:`goal_window_table`).
     Returns ``report.md``'s path. A label whose path holds no runs, or a bad window, raises
     ``ValueError`` before any file is written."""
     runs = {label: find_runs(d) for label, d in groups.items()}
@@ -208,7 +270,11 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
     plot_success_curves(curves, out / "success.png", title=title, dashed=list(refs),
                         max_step=max(ours) if ours and refs else None)
     plot_success_curves(runs, out / "final_distance.png", title=title, metric="final_distance")
-    lines = [f"# {title or 'Report'}", "", "![success](success.png) ![final distance](final_distance.png)", "",
+    censored = {label: [censored_steps(p) for p in paths] for label, paths in curves.items()}
+    plot_solved_share({label: solved_share(c) for label, c in censored.items()}, out / "solved.png", title=title,
+                      dashed=list(refs), max_step=max(ours) if ours and refs else None)
+    lines = [f"# {title or 'Report'}", "",
+             "![success](success.png) ![final distance](final_distance.png) ![seeds at success 1.0](solved.png)", "",
              "| method | seeds | steps to success 1.0 (mean +- std) | 95 % interval of the mean | per seed "
              "| final success | wall time / seed (s) | curriculum share of wall time |",
              "|---|---|---|---|---|---|---|---|"]
@@ -229,15 +295,23 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
         share = f"{100 * np.mean(s['share']):.1f} %" if s["share"] else "-"
         lines.append(f"| {label} | {len(paths)} | {steps} | {interval} | {per_seed} | {final} | {wall} | {share} |")
     if compare:
-        lines += ["", "Rank tests of the steps to the first success 1.0 (two-sided Mann-Whitney U over independent "
-                  "seeds; a seed that never gets there ranks last):", "", "| methods | seeds | U | p |", "|---|---|---|---|"]
+        lines += ["", "Rank tests of the steps to the first success 1.0 over independent seeds, two-sided: "
+                  "Mann-Whitney U (a seed that never gets there ranks last; \"-\" where a seed without a success "
+                  "has not finished, which it would count as never) and the log-rank test (a seed without a "
+                  "success counts as not there by its last evaluation; z > 0: the first method gets there sooner):",
+                  "", "| methods | seeds | Mann-Whitney U | p | log-rank z | p |", "|---|---|---|---|---|---|"]
         for a, b in compare:
             missing = [x for x in (a, b) if x not in summaries]
             if missing:
                 raise ValueError(f"--compare names {missing[0]!r}, which is not a label of this report "
                                  f"({', '.join(summaries)})")
+            pending = any(h is None and unfinished(p) is not None
+                          for x in (a, b) for p, h in zip(curves[x], summaries[x]["hits"], strict=True))
             t = rank_test(summaries[a]["hits"], summaries[b]["hits"])
-            lines.append(f"| {a} vs {b} | {t['n_a']} vs {t['n_b']} | {t['u']:.1f} | {t['p']:.3f} |")
+            mw = "- | -" if pending else f"{t['u']:.1f} | {_p(t['p'])}"
+            lr = logrank_test(censored[a], censored[b])
+            lrs = "- | -" if np.isnan(lr["p"]) else f"{lr['z']:+.2f} | {_p(lr['p'])}"
+            lines.append(f"| {a} vs {b} | {t['n_a']} vs {t['n_b']} | {mw} | {lrs} |")
     if refs:
         lines += ["", f"Dashed, and rows {', '.join(refs)}: curves given with `--reference` (each run's evaluation "
                   "file as it was shipped, its whole length in the table, drawn up to this report's longest run)."]

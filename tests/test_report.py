@@ -55,6 +55,12 @@ def test_a_run_that_has_not_finished_says_so_in_its_seed_cell(tmp_path):
     (done / "summary.json").write_text('{"wall_time_s": 30.0}')
     assert main(["report", f"M={tmp_path / 'm'}", "--out", str(tmp_path / "rep")]) == 0
     assert "| M | 2 | - | - | - (unfinished, 3k of 600k), - |" in (tmp_path / "rep" / "report.md").read_text()
+    # beside another method, the unfinished seed has no Mann-Whitney rank (it would count as never
+    # getting there), and the log-rank test takes it as not there by 3,000 steps
+    _eval_csv(tmp_path / "n" / "seed0" / "eval.csv", [0, 1, 1])
+    assert main(["report", f"M={tmp_path / 'm'}", f"N={tmp_path / 'n'}", "--compare", "N", "M",
+                 "--out", str(tmp_path / "rep2")]) == 0
+    assert "| N vs M | 1 vs 2 | - | - | +1.41 | 0.157 |" in (tmp_path / "rep2" / "report.md").read_text()
 
 
 def test_curriculum_picture(tmp_path):
@@ -99,6 +105,47 @@ def test_rank_test_and_bootstrap_interval():
     assert 1.0 <= lo < 3.0 < hi <= 5.0 and bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0]) == (lo, hi)  # seeded
 
 
+def test_logrank_test_of_censored_seeds(tmp_path):
+    import math
+
+    from pidcrl.report import censored_steps, logrank_test
+
+    assert censored_steps(_eval_csv(tmp_path / "a.csv", [0, 1, 0])) == (2000.0, True)
+    assert censored_steps(_eval_csv(tmp_path / "b.csv", [0, 0.5, 0.9])) == (3000.0, False)  # not there by its last
+    # worked by hand: at 1,000 steps 4 seeds at risk, 1 success (from a): expected 2/4, variance 1/4;
+    # at 2,000, 3 at risk (a: 1), 1 success (a): expected 1/3, variance 2/9; at 3,000 only b's seeds
+    # are at risk (no variance). z = (2 - 5/6) / sqrt(1/4 + 2/9)
+    z = (2 - 5 / 6) / math.sqrt(1 / 4 + 2 / 9)
+    t = logrank_test([(1000, True), (2000, True)], [(3000, True), (3000, False)])
+    assert math.isclose(t["z"], z) and math.isclose(t["p"], math.erfc(z / math.sqrt(2)))
+    assert t["n_a"] == t["n_b"] == 2
+    assert math.isclose(logrank_test([(3000, True), (3000, False)], [(1000, True), (2000, True)])["z"], -z)
+    # a seed stopped early without a success is censored where it stopped, not counted as never
+    early = logrank_test([(1000, True), (2000, True)], [(500, False), (3000, True)])
+    assert early["p"] > t["p"]
+    nothing = logrank_test([(1000, False)], [(2000, False)])  # no success on either side: no test
+    assert math.isnan(nothing["z"]) and math.isnan(nothing["p"])
+
+
+def test_solved_share_is_the_kaplan_meier_estimate():
+    import numpy as np
+
+    from pidcrl.report import solved_share
+
+    # three seeds get there at 96k, 120k and 131k; a fourth is censored at 20k, before any of them,
+    # so each later success takes a third of the remaining share
+    s = solved_share([(96e3, True), (120e3, True), (131e3, True), (20e3, False)])
+    assert np.array_equal(s["step"], [0, 20e3, 96e3, 120e3, 131e3])
+    assert np.allclose(s["share"], [0, 0, 1 / 3, 2 / 3, 1])
+    inside = np.isfinite(s["low"])
+    assert (s["low"][inside] <= s["share"][inside]).all() and (s["share"][inside] <= s["high"][inside]).all()
+    assert 0 < s["low"][2] < 1 / 3 < s["high"][2] < 1
+    # a seed censored after a success leaves the share below 1
+    assert np.allclose(solved_share([(1000, True), (5000, False)])["share"], [0, 0.5, 0.5])
+    never = solved_share([(1000, False), (5000, False)])  # flat at 0 to the longest seed
+    assert np.array_equal(never["step"], [0, 5000]) and np.array_equal(never["share"], [0, 0])
+
+
 def test_report_compares_two_methods(tmp_path):
     for seed, curve in enumerate([[0, 1, 1], [1, 1, 1]]):
         _eval_csv(tmp_path / "fast" / f"seed{seed}" / "eval.csv", curve)
@@ -106,7 +153,10 @@ def test_report_compares_two_methods(tmp_path):
         _eval_csv(tmp_path / "slow" / f"seed{seed}" / "eval.csv", curve)
     assert main(["report", f"fast={tmp_path / 'fast'}", f"slow={tmp_path / 'slow'}", "--compare", "fast", "slow",
                  "--out", str(tmp_path / "rep")]) == 0
-    assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 |" in (tmp_path / "rep" / "report.md").read_text()
+    # Mann-Whitney as below; log-rank: fast's seeds get there at 1,000 and 2,000, slow's at 3,000 and
+    # never (censored at 3,000): z = +1.70, p = 0.090 (worked out in test_logrank_test_of_censored_seeds)
+    assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 | +1.70 | 0.090 |" in (tmp_path / "rep" / "report.md").read_text()
+    assert (tmp_path / "rep" / "solved.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["report", f"fast={tmp_path / 'fast'}", "--compare", "fast", "nope", "--out", str(tmp_path / "r2")]) == 2
 
 

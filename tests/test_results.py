@@ -70,7 +70,7 @@ def test_results_writes_every_figure_and_the_tables_between_the_markers(tmp_path
     manifest, doc = _fixture(tmp_path)
     assert main(["results", str(manifest)]) == 0
     out = tmp_path / "docs" / "results" / "cmp"
-    for name in ("success.png", "final_distance.png", "goals_A.png", "goals_B.png"):
+    for name in ("success.png", "final_distance.png", "solved.png", "goals_A.png", "goals_B.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     printed = capsys.readouterr().out
     assert f"wrote {out / 'report.md'} and its figures" in printed and f"wrote {doc}" in printed
@@ -82,7 +82,9 @@ def test_results_writes_every_figure_and_the_tables_between_the_markers(tmp_path
     # last wall time, the curriculum's share (A seed 0's summary.json: 10 of 40 s)
     assert "| A | 2 | 3,000 +- 1,000 | 2,000-4,000 | 2,000, 4,000 | 1.00 | 40 | 25.0 % |" in block
     assert "| B | 2 | - (1 of 2 seeds reach it) | - | 3,000, - | 0.75 | 40 | - |" in block
-    assert "| A vs B | 2 vs 2 | 1.0 | 0.667 |" in block  # the compare pair's rank test (A's 4,000 > B's 3,000)
+    # the compare pair's rank tests: Mann-Whitney (A's 4,000 > B's 3,000) and log-rank (B's second
+    # seed not there by its last evaluation, 4,000)
+    assert "| A vs B | 2 vs 2 | 1.0 | 0.667 | +0.78 | 0.433 |" in block
     assert "an outdated table" not in text
     assert not any(line.startswith(("#", "![")) for line in block)  # no heading, no figure lines
     assert _block(text, "table1") == [
