@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import csv
+import json
+import warnings
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "plot_success_curves",
-           "plot_solved_share", "plot_curriculum_goals"]
+__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "ended_solved",
+           "run_budget", "seed_curves", "plot_success_curves", "plot_solved_share", "plot_curriculum_goals"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -161,30 +163,93 @@ def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
 
 
 
+def ended_solved(eval_csv: str | Path) -> bool:
+    """Whether the run of ``eval_csv`` was ended by the early stop (``stop_after_solved``: its
+    ``summary.json`` says ``"stopped": "solved: ..."``), that is, it held success 1.0 at its end."""
+    summary = Path(eval_csv).parent / "summary.json"
+    if not summary.is_file():
+        return False
+    return str(json.loads(summary.read_text()).get("stopped", "")).startswith("solved")
+
+
+def run_budget(eval_csv: str | Path) -> float | None:
+    """The step budget (``total_steps`` of the ``config.json`` beside ``eval_csv``), ``None`` where
+    there is none (for example the reference implementation's curves)."""
+    config = Path(eval_csv).parent / "config.json"
+    budget = json.loads(config.read_text()).get("total_steps") if config.is_file() else None
+    return float(budget) if budget else None
+
+
+def seed_curves(paths: Sequence[str | Path], metric: str = "success_rate", *,
+                until: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The ``metric`` of several runs on one step grid (every step any of them evaluated):
+    ``(steps [T], values [runs, T])``, each run interpolated linearly between its own evaluations.
+    A run ended by the early stop (:func:`ended_solved`) keeps its last value up to its budget
+    (:func:`run_budget`) or ``until``, whichever is sooner, on the grid's steps and at that step;
+    any other run is NaN outside its evaluations (after its end: unfinished, or shorter)."""
+    runs = [(p, c) for p in paths if (c := read_csv_columns(p)) and metric in c]
+    if not runs:
+        return np.zeros(0), np.zeros((0, 0))
+    held = {}
+    for n, (p, c) in enumerate(runs):  # how far an early-stopped run is held
+        if ended_solved(p):
+            ends = [x for x in (run_budget(p), until) if x is not None]
+            held[n] = max(min(ends), c["step"][-1]) if ends else c["step"][-1]
+    steps = np.unique(np.concatenate([c["step"] for _, c in runs] + [list(held.values())]))
+    values = np.full((len(runs), len(steps)), np.nan)
+    for n, (_, c) in enumerate(runs):
+        values[n] = np.interp(steps, c["step"], c[metric], left=np.nan, right=np.nan)
+        if n in held:
+            values[n, (steps > c["step"][-1]) & (steps <= held[n])] = c[metric][-1]
+    return steps, values
+
+
+def _legend_below(fig, ax, out: str | Path) -> Path:
+    """Saves the figure with its legend under the axis label, outside tight_layout's box, where
+    it hides no curve."""
+    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), fontsize=7, frameon=False)
+    legend.set_in_layout(False)
+    return save_figure(fig, out, bbox_inches="tight", bbox_extra_artists=[legend])
+
+
 def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path, *, title: str = "",
                         metric: str = "success_rate", dashed: Sequence[str] = (), max_step: float | None = None) -> Path:
     """Plots an ``eval.csv`` column (the success rate by default) against steps, one line per
-    group (mean over its ``eval.csv`` files, with a +-std band where a group has several
-    seeds). Seeds are cut to the shortest. Groups named in ``dashed`` (the reference
-    implementation's curves) are drawn dashed; ``max_step`` limits the x axis."""
+    group: the mean over its runs (:func:`seed_curves`: a run the early stop ended held at its last
+    value up to its budget or the longest run of the figure), with a +-std band where a group has
+    several.
+    Where some of a group's runs have no evaluation (unfinished or shorter), the mean over the
+    others goes on dotted. Groups named in ``dashed`` (the reference implementation's curves) are
+    drawn dashed; ``max_step`` limits the x axis. With more than two groups the legend goes below
+    the axes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    longest = [read_csv_columns(p) for paths in groups.values() for p in paths]
+    until = max((c["step"][-1] for c in longest if c and metric in c), default=None)
+    if max_step is not None and until is not None:
+        until = min(until, max_step)
     for label, paths in groups.items():
-        runs = [read_csv_columns(p) for p in paths]
-        runs = [r for r in runs if r and metric in r]
-        if not runs:
+        steps, values = seed_curves(paths, metric, until=until)
+        if not len(values):
             continue
-        n = min(len(r["step"]) for r in runs)
-        steps = runs[0]["step"][:n]
-        values = np.stack([r[metric][:n] for r in runs])
-        mean, std = values.mean(0), values.std(0)
-        line, = ax.plot(steps, mean, label=f"{label} ({len(runs)} run{'s' if len(runs) > 1 else ''})",
-                        linestyle="--" if label in dashed else "-")
-        if len(runs) > 1:
+        have = np.isfinite(values).sum(0)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # steps without any run: NaN
+            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+        style = "--" if label in dashed else "-"
+        every = have == len(values)
+        n = len(values)
+        line, = ax.plot(steps, np.where(every, mean, np.nan), label=f"{label} ({n} run{'s' if n > 1 else ''})",
+                        linestyle=style)
+        if not every.all():  # the mean over the runs that go on, joined to the full one
+            some = ~every & (have > 0)
+            some[:-1] |= some[1:] & every[:-1]
+            ax.plot(steps, np.where(some, mean, np.nan), linestyle=":", color=line.get_color())
+        if n > 1:
             lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
             ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
     ax.set_xlabel("environment steps")
@@ -196,8 +261,11 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
-    if ax.lines:
-        ax.legend(loc="upper left", fontsize=8)
+    if not ax.lines:
+        return save_figure(fig, out)
+    if len(groups) > 2:
+        return _legend_below(fig, ax, out)
+    ax.legend(loc="upper left", fontsize=8)
     return save_figure(fig, out)
 
 
@@ -227,12 +295,7 @@ def plot_solved_share(curves: dict[str, dict[str, np.ndarray]], out: str | Path,
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
-    if not ax.lines:
-        return save_figure(fig, out)
-    # the legend below the axis label, outside tight_layout's box (the curves rise across the whole plot)
-    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), fontsize=7, frameon=False)
-    legend.set_in_layout(False)
-    return save_figure(fig, out, bbox_inches="tight", bbox_extra_artists=[legend])
+    return _legend_below(fig, ax, out) if ax.lines else save_figure(fig, out)  # the curves rise across the plot
 
 
 def plot_curriculum_goals(curriculum_csv: str | Path, spec, out: str | Path, *, panels: int = 4,

@@ -14,13 +14,18 @@ from typing import Sequence
 import numpy as np
 
 from pidcrl.mazes import get_maze
-from pidcrl.plotting import plot_curriculum_goals, plot_solved_share, plot_success_curves, read_csv_columns
+from pidcrl.plotting import (plot_curriculum_goals, plot_solved_share, plot_success_curves, read_csv_columns,
+                             run_budget)
 
 __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "steps_to_success", "unfinished",
            "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "censored_steps", "logrank_test",
            "solved_share", "goal_window_table", "write_report", "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
+CURVES_CAPTION = ("Curves: the mean over a method's seeds, +- std; dotted where some of its seeds have no evaluation "
+                  "(unfinished or shorter runs); a seed ended by the early stop is held at its last values "
+                  "(success 1.0) up to its budget. Share of seeds at success 1.0: Kaplan-Meier, with 95 % bands, a seed without a "
+                  "success counting up to its last evaluation.")
 # widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
 GOAL_WINDOWS = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000)
 MAX_GOAL_WINDOWS = 8
@@ -39,10 +44,9 @@ def unfinished(eval_csv: str | Path) -> tuple[float, float] | None:
     """``(last evaluated step, step budget)`` of a run that has not finished: its directory holds
     a ``config.json`` but no ``summary.json`` (the loop writes it when a run ends) and its curve
     stops short of the budget; ``None`` for a finished run, or a curve of another source."""
-    run = Path(eval_csv).parent
-    if (run / "summary.json").is_file() or not (run / "config.json").is_file():
+    if (Path(eval_csv).parent / "summary.json").is_file():
         return None
-    budget = json.loads((run / "config.json").read_text()).get("total_steps")
+    budget = run_budget(eval_csv)
     cols = read_csv_columns(eval_csv)
     last = float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0
     return (last, float(budget)) if budget and last < budget else None
@@ -275,6 +279,7 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
                       dashed=list(refs), max_step=max(ours) if ours and refs else None)
     lines = [f"# {title or 'Report'}", "",
              "![success](success.png) ![final distance](final_distance.png) ![seeds at success 1.0](solved.png)", "",
+             CURVES_CAPTION, "",
              "| method | seeds | steps to success 1.0 (mean +- std) | 95 % interval of the mean | per seed "
              "| final success | wall time / seed (s) | curriculum share of wall time |",
              "|---|---|---|---|---|---|---|---|"]

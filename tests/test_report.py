@@ -63,6 +63,37 @@ def test_a_run_that_has_not_finished_says_so_in_its_seed_cell(tmp_path):
     assert "| N vs M | 1 vs 2 | - | - | +1.41 | 0.157 |" in (tmp_path / "rep2" / "report.md").read_text()
 
 
+def test_seed_curves_hold_a_solved_run_and_leave_an_unfinished_one_open(tmp_path):
+    import json
+
+    import numpy as np
+
+    from pidcrl.plotting import ended_solved, seed_curves
+
+    solved = _eval_csv(tmp_path / "solved" / "eval.csv", [0, 1, 1])  # the early stop ended it at 3,000
+    (solved.parent / "summary.json").write_text(json.dumps({"stopped": "solved: 2 consecutive evaluations at 1.0"}))
+    budget = _eval_csv(tmp_path / "budget" / "eval.csv", [0, 0, 0.5, 0.5, 1])  # ran its whole budget
+    (budget.parent / "summary.json").write_text(json.dumps({"stopped": "budget"}))
+    running = _eval_csv(tmp_path / "running" / "eval.csv", [0, 0.5])  # no summary: not finished
+    assert ended_solved(solved) and not ended_solved(budget) and not ended_solved(running)
+    steps, values = seed_curves([solved, budget, running], until=6000)
+    assert np.array_equal(steps, [1000, 2000, 3000, 4000, 5000, 6000])
+    assert np.array_equal(values[0], [0, 1, 1, 1, 1, 1])  # held at its last evaluation, to `until`
+    assert np.array_equal(values[1, :5], [0, 0, 0.5, 0.5, 1]) and np.isnan(values[1, 5])
+    assert np.array_equal(values[2, :2], [0, 0.5]) and np.isnan(values[2, 2:]).all()
+    # held only up to its own budget where that comes first
+    (solved.parent / "config.json").write_text(json.dumps({"total_steps": 4000}))
+    steps, values = seed_curves([solved, budget], until=6000)
+    assert np.array_equal(steps, [1000, 2000, 3000, 4000, 5000])
+    assert np.array_equal(values[0, :4], [0, 1, 1, 1]) and np.isnan(values[0, 4])
+    # a run evaluated every 2,000 steps, pooled with one evaluated every 1,000: interpolated between
+    sparse = tmp_path / "sparse.csv"
+    sparse.write_text("step,success_rate\n2000,0.0\n4000,1.0\n")
+    steps, values = seed_curves([sparse, budget])
+    assert np.array_equal(steps, [1000, 2000, 3000, 4000, 5000])
+    assert np.isnan(values[0, 0]) and np.array_equal(values[0, 1:4], [0, 0.5, 1]) and np.isnan(values[0, 4])
+
+
 def test_curriculum_picture(tmp_path):
     path = tmp_path / "curriculum.csv"
     with open(path, "w", newline="") as f:
