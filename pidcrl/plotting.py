@@ -10,8 +10,9 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "ended_solved",
-           "run_budget", "seed_curves", "plot_success_curves", "plot_solved_share", "plot_curriculum_goals"]
+__all__ = ["save_png", "save_figure", "plot_maze", "save_maze_figure", "read_csv_columns", "stopped_solved",
+           "ended_solved", "run_budget", "seed_curves", "partial_mask", "plot_success_curves", "plot_solved_share",
+           "plot_curriculum_goals"]
 
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
@@ -163,13 +164,20 @@ def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
 
 
 
+def stopped_solved(summary: dict) -> bool:
+    """Whether a run's ``summary.json`` (as a dict) says the early stop ended it
+    (``stop_after_solved``: ``"stopped": "solved: ..."``, :func:`pidcrl.run_state.solved_reason`)."""
+    return str(summary.get("stopped", "")).startswith("solved")
+
+
 def ended_solved(eval_csv: str | Path) -> bool:
-    """Whether the run of ``eval_csv`` was ended by the early stop (``stop_after_solved``: its
-    ``summary.json`` says ``"stopped": "solved: ..."``), that is, it held success 1.0 at its end."""
-    summary = Path(eval_csv).parent / "summary.json"
-    if not summary.is_file():
+    """Whether the run of ``eval_csv`` was ended by the early stop (:func:`stopped_solved` of the
+    ``summary.json`` beside it), that is, it held success 1.0 at its end."""
+    try:
+        summary = json.loads((Path(eval_csv).parent / "summary.json").read_text())
+    except (OSError, ValueError):
         return False
-    return str(json.loads(summary.read_text()).get("stopped", "")).startswith("solved")
+    return isinstance(summary, dict) and stopped_solved(summary)
 
 
 def run_budget(eval_csv: str | Path) -> float | None:
@@ -202,6 +210,18 @@ def seed_curves(paths: Sequence[str | Path], metric: str = "success_rate", *,
         if n in held:
             values[n, (steps > c["step"][-1]) & (steps <= held[n])] = c[metric][-1]
     return steps, values
+
+
+def partial_mask(have: np.ndarray, runs: int) -> np.ndarray:
+    """Where a mean curve is drawn dotted: the steps where some but not all of ``runs`` runs have a
+    value (``have`` ``[T]``, how many do), and the full steps next to them, so that the dotted
+    line joins the solid one on either side."""
+    every = have == runs
+    some = (have > 0) & ~every
+    join = some.copy()
+    join[:-1] |= some[1:] & every[:-1]
+    join[1:] |= some[:-1] & every[1:]
+    return join
 
 
 def _legend_below(fig, ax, out: str | Path) -> Path:
@@ -245,10 +265,9 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
         n = len(values)
         line, = ax.plot(steps, np.where(every, mean, np.nan), label=f"{label} ({n} run{'s' if n > 1 else ''})",
                         linestyle=style)
-        if not every.all():  # the mean over the runs that go on, joined to the full one
-            some = ~every & (have > 0)
-            some[:-1] |= some[1:] & every[:-1]
-            ax.plot(steps, np.where(some, mean, np.nan), linestyle=":", color=line.get_color())
+        if not every.all():  # the mean over the runs that have an evaluation, joined to the full one
+            ax.plot(steps, np.where(partial_mask(have, len(values)), mean, np.nan), linestyle=":",
+                    color=line.get_color())
         if n > 1:
             lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
             ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
@@ -283,10 +302,10 @@ def plot_solved_share(curves: dict[str, dict[str, np.ndarray]], out: str | Path,
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
     for label, c in curves.items():
         line, = ax.step(c["step"], c["share"], where="post", label=label, linestyle="--" if label in dashed else "-")
-        band = np.isfinite(c["low"]) & np.isfinite(c["high"])
-        if band.sum() > 1:
-            ax.fill_between(c["step"], np.where(band, c["low"], np.nan), np.where(band, c["high"], np.nan), step="post",
-                            alpha=0.12 if label in dashed else 0.2, color=line.get_color())
+        band = np.isfinite(c["low"]) & np.isfinite(c["high"])  # no interval (no variance): no width there
+        if band.any():
+            ax.fill_between(c["step"], np.where(band, c["low"], c["share"]), np.where(band, c["high"], c["share"]),
+                            step="post", alpha=0.12 if label in dashed else 0.2, color=line.get_color())
     ax.set_xlabel("environment steps")
     ax.set_ylabel("share of seeds at success 1.0")
     ax.set_ylim(-0.02, 1.02)

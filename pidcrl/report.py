@@ -17,14 +17,14 @@ from pidcrl.mazes import get_maze
 from pidcrl.plotting import (plot_curriculum_goals, plot_solved_share, plot_success_curves, read_csv_columns,
                              run_budget)
 
-__all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "steps_to_success", "unfinished",
-           "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "censored_steps", "logrank_test",
+__all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "steps_to_success", "last_step",
+           "unfinished", "seed_cell", "find_runs", "bootstrap_ci", "rank_test", "censored_steps", "logrank_test",
            "solved_share", "goal_window_table", "write_report", "report_tables"]
 
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
 CURVES_CAPTION = ("Curves: the mean over a method's seeds, +- std; dotted where some of its seeds have no evaluation "
                   "(unfinished or shorter runs); a seed ended by the early stop is held at its last values "
-                  "(success 1.0) up to its budget. Share of seeds at success 1.0: Kaplan-Meier, with 95 % bands, a seed without a "
+                  "(success 1.0) up to its budget or the longest run of the figure. Share of seeds at success 1.0: Kaplan-Meier, with 95 % bands, a seed without a "
                   "success counting up to its last evaluation.")
 # widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
 GOAL_WINDOWS = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000)
@@ -40,6 +40,12 @@ def steps_to_success(eval_csv: str | Path, *, level: float = 1.0) -> float | Non
     return float(cols["step"][hit[0]]) if len(hit) else None
 
 
+def last_step(eval_csv: str | Path) -> float:
+    """The step of a run's last evaluation (0 for an empty curve)."""
+    cols = read_csv_columns(eval_csv)
+    return float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0
+
+
 def unfinished(eval_csv: str | Path) -> tuple[float, float] | None:
     """``(last evaluated step, step budget)`` of a run that has not finished: its directory holds
     a ``config.json`` but no ``summary.json`` (the loop writes it when a run ends) and its curve
@@ -47,8 +53,7 @@ def unfinished(eval_csv: str | Path) -> tuple[float, float] | None:
     if (Path(eval_csv).parent / "summary.json").is_file():
         return None
     budget = run_budget(eval_csv)
-    cols = read_csv_columns(eval_csv)
-    last = float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0
+    last = last_step(eval_csv)
     return (last, float(budget)) if budget and last < budget else None
 
 
@@ -114,8 +119,7 @@ def censored_steps(eval_csv: str | Path, *, level: float = 1.0) -> tuple[float, 
     hit = steps_to_success(eval_csv, level=level)
     if hit is not None:
         return hit, True
-    cols = read_csv_columns(eval_csv)
-    return (float(cols["step"][-1]) if cols and len(cols.get("step", ())) else 0.0), False
+    return last_step(eval_csv), False
 
 
 def _censored_data(runs: Sequence[tuple[float, bool]]):
@@ -124,18 +128,63 @@ def _censored_data(runs: Sequence[tuple[float, bool]]):
     return CensoredData(uncensored=[s for s, hit in runs if hit], right=[s for s, hit in runs if not hit])
 
 
-def logrank_test(a: Sequence[tuple[float, bool]], b: Sequence[tuple[float, bool]]) -> dict[str, float]:
-    """Two-sided log-rank test (``scipy.stats.logrank``) of two methods' steps to the first success
-    1.0, each seed given as :func:`censored_steps`: a seed without a success counts as one that has
-    not got there by its last evaluation, so unfinished seeds and runs of different lengths are
-    compared fairly. ``z`` > 0: the first method gets there sooner than the pooled hazard predicts.
-    ``z`` and ``p`` are NaN where neither method has a success."""
+def _logrank_z(steps: np.ndarray, hits: np.ndarray, in_a: np.ndarray) -> np.ndarray:
+    """The log-rank statistic of ``scipy.stats.logrank`` (observed minus expected successes of the
+    first group over the square root of their variance, summed over the steps where a seed got
+    there) for pooled seeds ``steps``/``hits`` ``[n]`` and group memberships ``in_a`` ``[..., n]``
+    (1 for the first group), all memberships at once; NaN where the variance is 0."""
+    times = np.unique(steps[hits])
+    at_risk = (steps[None, :] >= times[:, None]).astype(np.float64)  # [J, n]
+    got_there = ((steps[None, :] == times[:, None]) & hits[None, :]).astype(np.float64)
+    n, d = at_risk.sum(1), got_there.sum(1)
+    share = (in_a @ at_risk.T) / n  # [..., J]: the first group's share of the seeds at risk
+    observed = in_a @ got_there.sum(0)
+    variance = (d * share * (1 - share) * np.where(n > 1, (n - d) / np.maximum(n - 1, 1), 0.0)).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(variance > 0, (observed - (d * share).sum(-1)) / np.sqrt(variance), np.nan)
+
+
+def logrank_test(a: Sequence[tuple[float, bool]], b: Sequence[tuple[float, bool]], *,
+                 resamples: int = 20_000, seed: int = 0) -> dict[str, float]:
+    """Two-sided log-rank test of two methods' steps to the first success 1.0, each seed given as
+    :func:`censored_steps`: a seed without a success counts as one that has not got there by its
+    last evaluation, so unfinished seeds and runs of different lengths count for the steps they
+    ran. ``z`` is ``scipy.stats.logrank``'s statistic (> 0: the first method gets there sooner than
+    the pooled rate predicts). ``p`` is a permutation p: the share of the ways of splitting the
+    pooled seeds into groups of the two sizes whose statistic is at least as extreme, doubled for
+    the smaller side (every split where there are at most ``resamples``, else a seeded random
+    sample of that many, the observed split counted once more). The normal approximation of
+    ``logrank``'s own p is too optimistic with a handful of seeds a side (0.030 where the exact p
+    is 0.056, 5 against 5). The permutation treats the seeds as exchangeable, censoring included.
+    ``z`` and ``p`` are NaN where neither method has a success or the statistic has no variance."""
+    import warnings
+    from math import comb
+
     from scipy.stats import logrank
 
-    if not any(hit for _, hit in (*a, *b)):
-        return {"z": float("nan"), "p": float("nan"), "n_a": len(a), "n_b": len(b)}
-    res = logrank(_censored_data(a), _censored_data(b), alternative="two-sided")
-    return {"z": float(res.statistic), "p": float(res.pvalue), "n_a": len(a), "n_b": len(b)}
+    nan = {"z": float("nan"), "p": float("nan"), "n_a": len(a), "n_b": len(b)}
+    if not any(hit for _, hit in (*a, *b)) or not a or not b:
+        return nan
+    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)  # no variance (every success at one tied step): NaN
+        z = float(logrank(_censored_data(a), _censored_data(b)).statistic)
+    if not np.isfinite(z):
+        return nan
+    steps = np.array([s for s, _ in (*a, *b)], dtype=np.float64)
+    hits = np.array([h for _, h in (*a, *b)], dtype=bool)
+    n, k = len(steps), len(a)
+    exact = comb(n, k) <= resamples
+    if exact:
+        splits = np.array(list(itertools.combinations(range(n), k)))
+    else:
+        splits = np.argsort(np.random.default_rng(seed).random((resamples, n)), axis=1)[:, :k]
+    in_a = np.zeros((len(splits), n))
+    np.put_along_axis(in_a, splits, 1.0, axis=1)
+    zs = np.nan_to_num(_logrank_z(steps, hits, in_a), nan=0.0)
+    tol = 1e-9 * max(1.0, abs(z))
+    extreme = np.array([(zs >= z - tol).sum(), (zs <= z + tol).sum()], dtype=np.float64)
+    p_sides = extreme / len(zs) if exact else (extreme + 1) / (len(zs) + 1)
+    return {"z": z, "p": float(min(1.0, 2 * p_sides.min())), "n_a": len(a), "n_b": len(b)}
 
 
 def solved_share(runs: Sequence[tuple[float, bool]], *, confidence: float = 0.95) -> dict[str, np.ndarray]:
@@ -303,7 +352,8 @@ def write_report(groups: dict[str, str | Path | Sequence[str | Path]], out: str 
         lines += ["", "Rank tests of the steps to the first success 1.0 over independent seeds, two-sided: "
                   "Mann-Whitney U (a seed that never gets there ranks last; \"-\" where a seed without a success "
                   "has not finished, which it would count as never) and the log-rank test (a seed without a "
-                  "success counts as not there by its last evaluation; z > 0: the first method gets there sooner):",
+                  "success counts as not there by its last evaluation; z > 0: the first method gets there sooner; "
+                  "p by permutation of the seeds between the two methods):",
                   "", "| methods | seeds | Mann-Whitney U | p | log-rank z | p |", "|---|---|---|---|---|---|"]
         for a, b in compare:
             missing = [x for x in (a, b) if x not in summaries]

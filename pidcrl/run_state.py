@@ -28,7 +28,7 @@ from pidcrl.curricula import CURRICULA, Curriculum
 from pidcrl.hardware import machine_record
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
-from pidcrl.plotting import plot_curriculum_goals, plot_success_curves
+from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, stopped_solved
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
@@ -89,7 +89,7 @@ def finished_summary(run_dir: str | Path, total_steps: int) -> dict | None:
         return None
     if not isinstance(summary, dict):
         return None
-    if str(summary.get("stopped", "")).startswith("solved") or summary.get("steps", 0) >= total_steps:
+    if stopped_solved(summary) or summary.get("steps", 0) >= total_steps:
         return summary
     return None
 

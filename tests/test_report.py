@@ -56,11 +56,12 @@ def test_a_run_that_has_not_finished_says_so_in_its_seed_cell(tmp_path):
     assert main(["report", f"M={tmp_path / 'm'}", "--out", str(tmp_path / "rep")]) == 0
     assert "| M | 2 | - | - | - (unfinished, 3k of 600k), - |" in (tmp_path / "rep" / "report.md").read_text()
     # beside another method, the unfinished seed has no Mann-Whitney rank (it would count as never
-    # getting there), and the log-rank test takes it as not there by 3,000 steps
+    # getting there), and the log-rank test takes it as not there by 3,000 steps (z = 2/3 / sqrt(2/9);
+    # of the 3 ways to pick N's one seed this is the most extreme, so p = 2 x 1/3)
     _eval_csv(tmp_path / "n" / "seed0" / "eval.csv", [0, 1, 1])
     assert main(["report", f"M={tmp_path / 'm'}", f"N={tmp_path / 'n'}", "--compare", "N", "M",
                  "--out", str(tmp_path / "rep2")]) == 0
-    assert "| N vs M | 1 vs 2 | - | - | +1.41 | 0.157 |" in (tmp_path / "rep2" / "report.md").read_text()
+    assert "| N vs M | 1 vs 2 | - | - | +1.41 | 0.667 |" in (tmp_path / "rep2" / "report.md").read_text()
 
 
 def test_seed_curves_hold_a_solved_run_and_leave_an_unfinished_one_open(tmp_path):
@@ -92,6 +93,18 @@ def test_seed_curves_hold_a_solved_run_and_leave_an_unfinished_one_open(tmp_path
     steps, values = seed_curves([sparse, budget])
     assert np.array_equal(steps, [1000, 2000, 3000, 4000, 5000])
     assert np.isnan(values[0, 0]) and np.array_equal(values[0, 1:4], [0, 0.5, 1]) and np.isnan(values[0, 4])
+
+
+def test_the_dotted_part_of_a_mean_curve_joins_the_solid_part_on_both_sides():
+    import numpy as np
+
+    from pidcrl.plotting import partial_mask
+
+    # 3 runs: one has no evaluation at the first step, one ends before the last two
+    have = np.array([2, 3, 3, 3, 2, 2])
+    assert partial_mask(have, 3).tolist() == [True, True, False, True, True, True]
+    assert not partial_mask(np.array([3, 3]), 3).any()
+    assert partial_mask(np.array([1, 0, 1]), 2).tolist() == [True, False, True]  # no run: no line
 
 
 def test_curriculum_picture(tmp_path):
@@ -148,7 +161,9 @@ def test_logrank_test_of_censored_seeds(tmp_path):
     # are at risk (no variance). z = (2 - 5/6) / sqrt(1/4 + 2/9)
     z = (2 - 5 / 6) / math.sqrt(1 / 4 + 2 / 9)
     t = logrank_test([(1000, True), (2000, True)], [(3000, True), (3000, False)])
-    assert math.isclose(t["z"], z) and math.isclose(t["p"], math.erfc(z / math.sqrt(2)))
+    # p by permutation: of the 6 ways to split the 4 seeds 2 and 2, this one has the largest z and
+    # its mirror the smallest, so the two-sided p is 2 x 1/6 (the normal approximation says 0.090)
+    assert math.isclose(t["z"], z) and math.isclose(t["p"], 1 / 3)
     assert t["n_a"] == t["n_b"] == 2
     assert math.isclose(logrank_test([(3000, True), (3000, False)], [(1000, True), (2000, True)])["z"], -z)
     # a seed stopped early without a success is censored where it stopped, not counted as never
@@ -156,6 +171,30 @@ def test_logrank_test_of_censored_seeds(tmp_path):
     assert early["p"] > t["p"]
     nothing = logrank_test([(1000, False)], [(2000, False)])  # no success on either side: no test
     assert math.isnan(nothing["z"]) and math.isnan(nothing["p"])
+    tied = logrank_test([(1000, True)], [(1000, True)])  # every success at one step: no variance, no test
+    assert math.isnan(tied["z"]) and math.isnan(tied["p"])
+
+
+def test_the_permutation_statistic_is_scipys_logrank():
+    import numpy as np
+    from scipy.stats import CensoredData, logrank
+
+    from pidcrl.report import _logrank_z
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        n = int(rng.integers(3, 12))
+        steps = rng.integers(1, 6, n).astype(float) * 1000  # with ties
+        hits = rng.random(n) < 0.6
+        hits[0] = True
+        in_a = np.zeros(n)
+        in_a[rng.permutation(n)[: int(rng.integers(1, n))]] = 1
+        a, b = in_a == 1, in_a == 0
+        with np.errstate(all="ignore"):
+            want = logrank(CensoredData(uncensored=steps[a & hits], right=steps[a & ~hits]),
+                           CensoredData(uncensored=steps[b & hits], right=steps[b & ~hits])).statistic
+        got = _logrank_z(steps, hits, in_a[None])[0]
+        assert (np.isnan(want) and np.isnan(got)) or np.isclose(got, want), (steps, hits, in_a)
 
 
 def test_solved_share_is_the_kaplan_meier_estimate():
@@ -185,8 +224,8 @@ def test_report_compares_two_methods(tmp_path):
     assert main(["report", f"fast={tmp_path / 'fast'}", f"slow={tmp_path / 'slow'}", "--compare", "fast", "slow",
                  "--out", str(tmp_path / "rep")]) == 0
     # Mann-Whitney as below; log-rank: fast's seeds get there at 1,000 and 2,000, slow's at 3,000 and
-    # never (censored at 3,000): z = +1.70, p = 0.090 (worked out in test_logrank_test_of_censored_seeds)
-    assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 | +1.70 | 0.090 |" in (tmp_path / "rep" / "report.md").read_text()
+    # never (censored at 3,000): z = +1.70, p = 0.333 (worked out in test_logrank_test_of_censored_seeds)
+    assert "| fast vs slow | 2 vs 2 | 0.0 | 0.333 | +1.70 | 0.333 |" in (tmp_path / "rep" / "report.md").read_text()
     assert (tmp_path / "rep" / "solved.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["report", f"fast={tmp_path / 'fast'}", "--compare", "fast", "nope", "--out", str(tmp_path / "r2")]) == 2
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from pidcrl.cli import labelled, main, make_parser
-from pidcrl.results import ResultsError, load_manifest, table1, update_markdown
+from pidcrl.results import ResultsError, _paths, load_manifest, table1, update_markdown
 from pidcrl.train import CURRICULUM_COLUMNS, EVAL_COLUMNS
 
 ROOT = Path(__file__).parents[1]
@@ -84,7 +84,7 @@ def test_results_writes_every_figure_and_the_tables_between_the_markers(tmp_path
     assert "| B | 2 | - (1 of 2 seeds reach it) | - | 3,000, - | 0.75 | 40 | - |" in block
     # the compare pair's rank tests: Mann-Whitney (A's 4,000 > B's 3,000) and log-rank (B's second
     # seed not there by its last evaluation, 4,000)
-    assert "| A vs B | 2 vs 2 | 1.0 | 0.667 | +0.78 | 0.433 |" in block
+    assert "| A vs B | 2 vs 2 | 1.0 | 0.667 | +0.78 | 0.667 |" in block
     assert "an outdated table" not in text
     assert not any(line.startswith(("#", "![")) for line in block)  # no heading, no figure lines
     assert _block(text, "table1") == [
@@ -178,10 +178,11 @@ def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
         quoted = [c for c in commands if c.out == out]
         assert len(quoted) == 1, f"docs/results.md should quote one `pidcrl report ... --out {out.as_posix()}`"
         command = quoted[0]
-        runs = {label: [ROOT / d for d in dirs.split(",")] for label, dirs in labelled(command.runs).items()}
-        assert runs == comparison.groups, comparison.id
-        assert {label: str(ROOT / g) for label, g in labelled(command.reference).items()} == comparison.references, \
-            comparison.id
+        # in the manifest's order, which is the order of the report's rows and colours
+        runs = [(label, _paths(dirs, ROOT)) for label, dirs in labelled(command.runs).items()]
+        assert runs == list(comparison.groups.items()), comparison.id
+        references = [(label, str(ROOT / g)) for label, g in labelled(command.reference).items()]
+        assert references == list(comparison.references.items()), comparison.id
         assert [tuple(pair) for pair in command.compare] == comparison.compare, comparison.id
         assert command.title == comparison.title, comparison.id
         assert command.goal_window == comparison.goal_window, comparison.id
