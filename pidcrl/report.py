@@ -24,8 +24,8 @@ __all__ = ["read_csv_columns", "plot_success_curves", "plot_curriculum_goals", "
 GOALS_CAPTION = "Curriculum goals over the run (first seed of each method):"
 CURVES_CAPTION = ("Curves: the mean over a method's seeds, +- std; dotted where some of its seeds have no evaluation "
                   "(unfinished or shorter runs); a seed ended by the early stop is held at its last values "
-                  "(success 1.0) up to its budget or the longest run of the figure. Share of seeds at success 1.0: Kaplan-Meier, with 95 % bands, a seed without a "
-                  "success counting up to its last evaluation.")
+                  "(success 1.0) up to its budget or the longest run of the figure. Share of seeds at success "
+                  "1.0: Kaplan-Meier, with 95 % bands, a seed without a success counting up to its last evaluation.")
 # widths of the goal table's step windows, the narrowest that gives at most MAX_GOAL_WINDOWS is chosen
 GOAL_WINDOWS = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000)
 MAX_GOAL_WINDOWS = 8

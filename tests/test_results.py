@@ -171,7 +171,8 @@ def test_the_results_document_quotes_each_comparison_as_its_manifest_entry():
     # names the manifest's labels and run directories, references, rank tests, --out, --title and
     # --goal-window, so the two cannot drift apart
     manifest = load_manifest(ROOT / "docs" / "results" / "manifest.toml")
-    commands = [make_parser().parse_args(argv) for argv in _quoted_report_commands((ROOT / "docs" / "results.md").read_text())]
+    argvs = _quoted_report_commands((ROOT / "docs" / "results.md").read_text())
+    commands = [make_parser().parse_args(argv) for argv in argvs]
     assert commands and all(c.command == "report" for c in commands)
     for comparison in manifest.comparisons.values():
         out = comparison.out.relative_to(ROOT)
