@@ -154,7 +154,8 @@ def make_parser() -> argparse.ArgumentParser:
     p_report.add_argument("runs", nargs="+", metavar="LABEL=DIR",
                           help="a label and a run directory, or a folder of seed run directories, or "
                           "several of them separated by commas (pooled under one label)")
-    p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and success.png")
+    p_report.add_argument("--out", type=Path, required=True, help="folder for report.md and its figures "
+                          "(success.png, final_distance.png, solved.png, goals_*.png)")
     p_report.add_argument("--title", default="")
     p_report.add_argument("--reference", action="append", default=[], metavar="LABEL=GLOB",
                           help="evaluation CSVs to draw dashed beside the runs, e.g. the reference implementation's: "
