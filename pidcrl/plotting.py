@@ -224,6 +224,20 @@ def partial_mask(have: np.ndarray, runs: int) -> np.ndarray:
     return join
 
 
+def _step_axes(ax, *, ylabel: str, share: bool, max_step: float | None, title: str) -> None:
+    """The axes of a curve over environment steps: labels, grid, title; ``share``: a 0-1 y axis;
+    ``max_step``: the x axis ends there."""
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    if share:
+        ax.set_ylim(-0.02, 1.02)
+    if max_step:
+        ax.set_xlim(0, max_step)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+
+
 def _legend_below(fig, ax, out: str | Path) -> Path:
     """Saves the figure with its legend under the axis label, outside tight_layout's box, where
     it hides no curve."""
@@ -271,15 +285,7 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
         if n > 1:
             lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
             ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(metric.replace("_", " "))
-    if metric == "success_rate":
-        ax.set_ylim(-0.02, 1.02)
-    if max_step:
-        ax.set_xlim(0, max_step)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
+    _step_axes(ax, ylabel=metric.replace("_", " "), share=metric == "success_rate", max_step=max_step, title=title)
     if not ax.lines:
         return save_figure(fig, out)
     if len(groups) > 2:
@@ -306,14 +312,7 @@ def plot_solved_share(curves: dict[str, dict[str, np.ndarray]], out: str | Path,
         if band.any():
             ax.fill_between(c["step"], np.where(band, c["low"], c["share"]), np.where(band, c["high"], c["share"]),
                             step="post", alpha=0.12 if label in dashed else 0.2, color=line.get_color())
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("share of seeds at success 1.0")
-    ax.set_ylim(-0.02, 1.02)
-    if max_step:
-        ax.set_xlim(0, max_step)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
+    _step_axes(ax, ylabel="share of seeds at success 1.0", share=True, max_step=max_step, title=title)
     return _legend_below(fig, ax, out) if ax.lines else save_figure(fig, out)  # the curves rise across the plot
 
 
