@@ -251,9 +251,8 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
     """Plots an ``eval.csv`` column (the success rate by default) against steps, one line per
     group: the mean over its runs (:func:`seed_curves`: a run the early stop ended held at its last
     value up to its budget or the longest run of the figure), with a +-std band where a group has
-    several.
-    Where some of a group's runs have no evaluation (unfinished or shorter), the mean over the
-    others goes on dotted. Groups named in ``dashed`` (the reference implementation's curves) are
+    several. Where some of a group's runs have no evaluation (unfinished or shorter), the mean over
+    the others goes on dotted. Groups named in ``dashed`` (the reference implementation's curves) are
     drawn dashed; ``max_step`` limits the x axis. With more than two groups the legend goes below
     the axes."""
     import matplotlib
@@ -274,14 +273,12 @@ def plot_success_curves(groups: dict[str, Sequence[str | Path]], out: str | Path
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # steps without any run: NaN
             mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-        style = "--" if label in dashed else "-"
-        every = have == len(values)
         n = len(values)
+        every = have == n
         line, = ax.plot(steps, np.where(every, mean, np.nan), label=f"{label} ({n} run{'s' if n > 1 else ''})",
-                        linestyle=style)
+                        linestyle="--" if label in dashed else "-")
         if not every.all():  # the mean over the runs that have an evaluation, joined to the full one
-            ax.plot(steps, np.where(partial_mask(have, len(values)), mean, np.nan), linestyle=":",
-                    color=line.get_color())
+            ax.plot(steps, np.where(partial_mask(have, n), mean, np.nan), linestyle=":", color=line.get_color())
         if n > 1:
             lo, hi = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if metric == "success_rate" else (mean - std, mean + std)
             ax.fill_between(steps, lo, hi, alpha=0.12 if label in dashed else 0.25, color=line.get_color())
