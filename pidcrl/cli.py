@@ -173,6 +173,16 @@ def make_parser() -> argparse.ArgumentParser:
     p_status.add_argument("dirs", nargs="*", type=Path, default=[Path("runs")], metavar="DIR",
                           help="run directories or folders of them (default: runs)")
 
+    p_keep = sub.add_parser("keep", help="copy a run directory to keep it as of its last checkpoint (with the "
+                            "checkpoint while it is unfinished, so that --resume continues the copy elsewhere)",
+                            description="Copies RUN_DIR to DEST without its lock and older checkpoint, with its CSV "
+                            "rows and recorded dataset ending at the step of its newest checkpoint; a finished run "
+                            "is copied whole. RUN_DIR may be training. An existing DEST run directory is replaced.")
+    p_keep.add_argument("run", type=Path, metavar="RUN_DIR")
+    p_keep.add_argument("dest", type=Path, metavar="DEST")
+    p_keep.add_argument("--checkpoint", action=argparse.BooleanOptionalAction, default=None,
+                        help="keep checkpoint.pt (default: only for an unfinished run)")
+
     p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
                                "between the results markers of its document",
                                description="For each comparison of the manifest, `pidcrl report` into its folder; "
@@ -261,6 +271,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             for path in write_results(args.manifest, markdown=args.markdown):
                 shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
                 print(f"wrote {shown}" + (" and its figures" if path.name == "report.md" else ""))
+        elif args.command == "keep":
+            from pidcrl.run_state import keep_run
+
+            kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint)
+            at = "whole, finished" if kept["finished"] else f"at its step {kept['step']:,}"
+            size = (args.dest / "checkpoint.pt").stat().st_size / 2**20 if kept["checkpoint"] else 0
+            print(f"kept {args.run} {at} in {args.dest}" + (f", with its checkpoint ({size:.1f} MiB)" if kept["checkpoint"] else ""))
         elif args.command == "status":
             from pidcrl.status import find_run_dirs, status_table, statuses_of
 

@@ -25,6 +25,7 @@ from pidcrl.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoi
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.csvfiles import append_rows, truncate_rows_after
 from pidcrl.curricula import CURRICULA, Curriculum
+from pidcrl.dataset import TrajectoryRecorder
 from pidcrl.hardware import machine_record
 from pidcrl.mazes import get_maze
 from pidcrl.objectives import AIMLoss
@@ -32,7 +33,7 @@ from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, stopped_
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
-           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "truncate_after", "save_run", "append_rows",
+           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "keep_run", "truncate_after", "save_run", "append_rows",
            "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder", "finished_summary",
            "sigterm_as_interrupt", "INTERRUPTED"]
 
@@ -416,6 +417,104 @@ def truncate_after(run_dir: Path, step: int) -> None:
     """Drops the rows written after the checkpoint at ``step`` from the run's CSV files."""
     for path in [run_dir / "eval.csv", run_dir / "curriculum.csv", *sorted((run_dir / "logs").rglob("*.csv"))]:
         truncate_rows_after(path, step)
+
+
+def _drop_partial_row(path: Path) -> None:
+    """Cuts a CSV file after its last complete line (a row still being written when it was copied)."""
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):
+        path.write_bytes(data[:end])
+
+
+def _readable_checkpoint(run_dir: Path) -> tuple[Path, int] | None:
+    """The newest checkpoint of ``run_dir`` that loads, and its step."""
+    for name in CHECKPOINTS:
+        path = run_dir / name
+        if not path.is_file():
+            continue
+        try:  # mmap: the step without reading the buffers
+            return path, int(torch.load(path, map_location="cpu", weights_only=False, mmap=True)["step"])
+        except Exception:  # noqa: BLE001  (a torn copy: a resume falls back to the one before, and so does this)
+            continue
+    return None
+
+
+def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None = None) -> dict:
+    """Copies a run directory to keep it (in a repository, on another disk) as of one checkpoint,
+    so that the copy is both a consistent record and, with its checkpoint, a run that
+    ``--resume`` continues on another machine.
+
+    The copy holds every file of the run except its lock (:data:`LOCK`), the older checkpoint and
+    unfinished temporary files. The rows of its CSV files (``eval.csv``, ``curriculum.csv``, the
+    torchrl logs) and a recorded dataset end at the step of the newest readable checkpoint (a resume
+    drops the later ones anyway), a row cut short by the copy is left out, and the checkpoint itself
+    is copied first, so a run that goes on training while it is kept is copied as of that step. A
+    finished run (``summary.json``) is copied whole.
+
+    Args:
+        run_dir: the run directory (``config.json`` and ``eval.csv``); it may be training.
+        dest: the run directory to write; an existing one (or an empty folder) is replaced.
+        checkpoint: keep ``checkpoint.pt`` (43 MB at 250k steps of a Spiral run): by default only
+            for an unfinished run, which needs it to be continued.
+
+    Returns:
+        ``{"step"`` (that of the checkpoint the copy ends at; ``None`` for a finished run without
+        one), ``"finished"``, ``"checkpoint"`` (whether it was kept)``}``.
+
+    Raises:
+        ValueError: ``run_dir`` is no run directory, an unfinished run has no readable checkpoint
+            yet, or ``dest`` is something other than a run directory or is being trained.
+    """
+    src, dest = Path(run_dir).resolve(), Path(dest).resolve()
+    if not (src / "config.json").is_file() or not (src / "eval.csv").is_file():
+        raise ValueError(f"{run_dir} is no run directory (it needs config.json and eval.csv); give a run's folder")
+    if dest == src or src in dest.parents:
+        raise ValueError(f"keep {run_dir} outside itself; give another destination than {dest}")
+    if dest.exists() and (not dest.is_dir() or (any(dest.iterdir()) and not (dest / "config.json").is_file())):
+        raise ValueError(f"{dest} exists and is no run directory; give an empty or new folder, or a kept run to replace")
+    if lock_holder(dest) is not None:
+        raise ValueError(f"{dest} is being trained ({LOCK}); stop that run first or keep into another folder")
+    finished = (src / "summary.json").is_file()
+    newest = _readable_checkpoint(src)
+    if newest is None and not finished:
+        raise ValueError(f"{run_dir} has no readable checkpoint yet, so no step to keep it at; keep it after its "
+                         "first checkpoint (checkpoint_every)")
+    keep = (not finished) if checkpoint is None else checkpoint
+    tmp = dest.parent / f".{dest.name}.keeping"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        step = None
+        if newest is not None:
+            shutil.copyfile(newest[0], tmp / CHECKPOINTS[0])  # first: the rows below end at its step
+            step = _readable_checkpoint(tmp)[1]
+        skip = {LOCK, *CHECKPOINTS}
+        for path in sorted(src.rglob("*")):
+            rel = path.relative_to(src)
+            if path.is_dir() or str(rel) in skip or (path.name.startswith(".") and path.name.endswith(".tmp")):
+                continue
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, tmp / rel)
+            if path.suffix == ".csv":
+                _drop_partial_row(tmp / rel)
+        if not finished:
+            truncate_after(tmp, step)
+            cfg = TrainConfig.from_dict(json.loads((tmp / "config.json").read_text()))
+            if (tmp / "dataset" / "episodes.bin").is_file():
+                spec = get_maze(cfg.maze)
+                recorder = TrajectoryRecorder(tmp / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
+                recorder.truncate_after(step)
+                recorder.close()
+        if not keep:
+            (tmp / CHECKPOINTS[0]).unlink(missing_ok=True)
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"step": step, "finished": finished, "checkpoint": keep and step is not None}
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:
