@@ -459,8 +459,8 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
             for an unfinished run, which needs it to be continued.
 
     Returns:
-        ``{"step"`` (that of the checkpoint the copy ends at; ``None`` for a finished run without
-        one), ``"finished"``, ``"checkpoint"`` (whether it was kept)``}``.
+        ``{"step"`` (that of the checkpoint the copy ends at; ``None`` for a finished run kept
+        without its checkpoint), ``"finished"``, ``"checkpoint"`` (whether it was kept)``}``.
 
     Raises:
         ValueError: ``run_dir`` is no run directory, an unfinished run has no readable checkpoint
@@ -485,10 +485,10 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        step = None
-        if newest is not None:
+        step = None if finished else newest[1]
+        if keep and newest is not None:
             shutil.copyfile(newest[0], tmp / CHECKPOINTS[0])  # first: the rows below end at its step
-            step = _readable_checkpoint(tmp)[1]
+            step = _readable_checkpoint(tmp)[1]  # the copy's (the run may have saved a newer one since)
         skip = {LOCK, *CHECKPOINTS}
         for path in sorted(src.rglob("*")):
             rel = path.relative_to(src)
@@ -506,15 +506,13 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
                 recorder = TrajectoryRecorder(tmp / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
                 recorder.truncate_after(step)
                 recorder.close()
-        if not keep:
-            (tmp / CHECKPOINTS[0]).unlink(missing_ok=True)
         if dest.exists():
             shutil.rmtree(dest)
         os.replace(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return {"step": step, "finished": finished, "checkpoint": keep and step is not None}
+    return {"step": step, "finished": finished, "checkpoint": (dest / CHECKPOINTS[0]).is_file()}
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:
