@@ -175,13 +175,15 @@ def make_parser() -> argparse.ArgumentParser:
 
     p_keep = sub.add_parser("keep", help="copy a run directory to keep it as of its last checkpoint (with the "
                             "checkpoint while it is unfinished, so that --resume continues the copy elsewhere)",
-                            description="Copies RUN_DIR to DEST without its lock and older checkpoint, with its CSV "
-                            "rows and recorded dataset ending at the step of its newest checkpoint; a finished run "
-                            "is copied whole. RUN_DIR may be training. An existing DEST run directory is replaced.")
+                            description="Copies RUN_DIR to DEST without its lock and older checkpoint. An unfinished "
+                            "run (it may be training) is copied as of its newest checkpoint: that checkpoint, the CSV "
+                            "rows and recorded dataset up to its step; a finished run as it ended, without its "
+                            "checkpoint unless --checkpoint. An earlier copy of the same run at DEST is replaced.")
     p_keep.add_argument("run", type=Path, metavar="RUN_DIR")
     p_keep.add_argument("dest", type=Path, metavar="DEST")
     p_keep.add_argument("--checkpoint", action=argparse.BooleanOptionalAction, default=None,
                         help="keep checkpoint.pt (default: only for an unfinished run)")
+    p_keep.add_argument("--overwrite", action="store_true", help="replace DEST even if it holds another run")
 
     p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
                                "between the results markers of its document",
@@ -274,10 +276,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "keep":
             from pidcrl.run_state import keep_run
 
-            kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint)
-            at = "whole, finished" if kept["finished"] else f"at its step {kept['step']:,}"
+            kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint, overwrite=args.overwrite)
+            at = "as it finished" if kept["finished"] else f"at its step {kept['step']:,}"
             size = (args.dest / "checkpoint.pt").stat().st_size / 2**20 if kept["checkpoint"] else 0
             print(f"kept {args.run} {at} in {args.dest}" + (f", with its checkpoint ({size:.1f} MiB)" if kept["checkpoint"] else ""))
+            if kept["palette"] and kept["checkpoint"]:
+                print(f"note: it resumes where its Palette model is at pidcrl.checkpoint={kept['palette']}")
         elif args.command == "status":
             from pidcrl.status import find_run_dirs, status_table, statuses_of
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from pidcrl.agent import AIMConfig, SACConfig
+from pidcrl.checkpoint import atomic_write_bytes
 from pidcrl.curricula import (CURRICULA, ALPGMMConfig, GoalGANConfig, HGGConfig, OutpaceConfig, PIDCRLConfig,
                               VDSConfig)
 from pidcrl.curricula.pidcrl import shipped_checkpoint
@@ -138,7 +139,7 @@ class TrainConfig:
                 if dataclasses.is_dataclass(getattr(self, f.name))}
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        atomic_write_bytes(path, (json.dumps(self.to_dict(), indent=2) + "\n").encode())
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":

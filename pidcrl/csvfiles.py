@@ -13,6 +13,8 @@ import csv
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from pidcrl.checkpoint import atomic_write_bytes
+
 __all__ = ["append_rows", "truncate_rows_after"]
 
 
@@ -28,9 +30,7 @@ def truncate_rows_after(path: str | Path, step: int) -> None:
     path = Path(path)
     if not path.is_file():
         return
-    with path.open(newline="") as f:
-        lines = f.read().splitlines(keepends=True)
-    kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(",", 1)[0]) <= step]
-    if len(kept) != len(lines):
-        with path.open("w", newline="") as f:
-            f.write("".join(kept))
+    lines = path.read_bytes().splitlines(keepends=True)
+    kept = [ln for ln in lines if not ln[:1].isdigit() or int(ln.split(b",", 1)[0]) <= step]
+    if len(kept) != len(lines):  # replaced whole, so a reader (pidcrl keep) never sees it half written
+        atomic_write_bytes(path, b"".join(kept))

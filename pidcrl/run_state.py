@@ -427,92 +427,141 @@ def _drop_partial_row(path: Path) -> None:
         path.write_bytes(data[:end])
 
 
-def _readable_checkpoint(run_dir: Path) -> tuple[Path, int] | None:
-    """The newest checkpoint of ``run_dir`` that loads, and its step."""
+def _copy_newest_checkpoint(run_dir: Path, to: Path) -> int | None:
+    """Copies the newest readable checkpoint of ``run_dir`` to ``to`` and returns its step (``None``,
+    and no file, if none loads). A run saving one meanwhile is met halfway: :func:`save_run` moves
+    ``checkpoint.pt`` to ``checkpoint.prev.pt`` before it writes the new one, so the name that is
+    gone is followed by the next."""
     for name in CHECKPOINTS:
-        path = run_dir / name
-        if not path.is_file():
+        try:
+            with (run_dir / name).open("rb") as f, to.open("wb") as out:
+                shutil.copyfileobj(f, out)
+            return int(torch.load(to, map_location="cpu", weights_only=False, mmap=True)["step"])
+        except FileNotFoundError:
             continue
-        try:  # mmap: the step without reading the buffers
-            return path, int(torch.load(path, map_location="cpu", weights_only=False, mmap=True)["step"])
         except Exception:  # noqa: BLE001  (a torn copy: a resume falls back to the one before, and so does this)
             continue
+    to.unlink(missing_ok=True)
     return None
 
 
-def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None = None) -> dict:
+# what finish_run writes: left out of the copy of a run that was unfinished when the copy began
+FINISH_FILES = ("summary.json", "success.png", "curriculum.png")
+
+
+def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None = None,
+             overwrite: bool = False) -> dict:
     """Copies a run directory to keep it (in a repository, on another disk) as of one checkpoint,
     so that the copy is both a consistent record and, with its checkpoint, a run that
-    ``--resume`` continues on another machine.
+    ``--resume`` continues elsewhere.
 
-    The copy holds every file of the run except its lock (:data:`LOCK`), the older checkpoint and
-    unfinished temporary files. The rows of its CSV files (``eval.csv``, ``curriculum.csv``, the
-    torchrl logs) and a recorded dataset end at the step of the newest readable checkpoint (a resume
-    drops the later ones anyway), a row cut short by the copy is left out, and the checkpoint itself
-    is copied first, so a run that goes on training while it is kept is copied as of that step. A
-    finished run (``summary.json``) is copied whole.
+    The copy holds the run's files except its lock (:data:`LOCK`) and the older checkpoint. For an
+    unfinished run (no ``summary.json``) the newest readable checkpoint is copied first, and the
+    rows of the CSV files (``eval.csv``, ``curriculum.csv``, the torchrl logs) and a recorded
+    dataset end at its step (a resume drops the later ones anyway), a row cut short by the copy is
+    left out, and the files of a finish (``summary.json`` and the pictures; one that happens during
+    the copy, or an earlier one of a run extended since) are left out: a run that goes on training
+    while it is kept is copied as of that checkpoint. A finished run is copied as it ended.
+    A PIDCRL run given its own Palette model (``pidcrl.checkpoint``) resumes only where that file
+    is at the same path: the result names it.
 
     Args:
         run_dir: the run directory (``config.json`` and ``eval.csv``); it may be training.
-        dest: the run directory to write; an existing one (or an empty folder) is replaced.
-        checkpoint: keep ``checkpoint.pt`` (43 MB at 250k steps of a Spiral run): by default only
-            for an unfinished run, which needs it to be continued.
+        dest: the run directory to write. An earlier copy of the same run (its ``config.json``
+            equal but for ``total_steps``) or an empty folder is replaced; anything else only with
+            ``overwrite``.
+        checkpoint: keep ``checkpoint.pt`` (its size grows with the replay buffer: 43 MB at 243k
+            steps of a Spiral run with the reference's agent); by default only for an unfinished
+            run, which needs it to be continued.
+        overwrite: replace ``dest`` whatever run it holds.
 
     Returns:
-        ``{"step"`` (that of the checkpoint the copy ends at; ``None`` for a finished run kept
-        without its checkpoint), ``"finished"``, ``"checkpoint"`` (whether it was kept)``}``.
+        ``{"step"`` (the checkpoint's the copy ends at; ``None`` for a finished run kept without
+        one), ``"finished"``, ``"checkpoint"`` (whether it was kept), ``"palette"`` (the Palette
+        model a resume needs at its path, or ``None``)``}``.
 
     Raises:
-        ValueError: ``run_dir`` is no run directory, an unfinished run has no readable checkpoint
-            yet, or ``dest`` is something other than a run directory or is being trained.
+        ValueError: ``run_dir`` is no agent run directory, an unfinished run has no readable
+            checkpoint, or ``dest`` is being trained, lies inside ``run_dir`` or holds
+            something else than a copy of this run (without ``overwrite``).
     """
     src, dest = Path(run_dir).resolve(), Path(dest).resolve()
     if not (src / "config.json").is_file() or not (src / "eval.csv").is_file():
-        raise ValueError(f"{run_dir} is no run directory (it needs config.json and eval.csv); give a run's folder")
-    if dest == src or src in dest.parents:
-        raise ValueError(f"keep {run_dir} outside itself; give another destination than {dest}")
-    if dest.exists() and (not dest.is_dir() or (any(dest.iterdir()) and not (dest / "config.json").is_file())):
-        raise ValueError(f"{dest} exists and is no run directory; give an empty or new folder, or a kept run to replace")
+        what = ("a Palette run directory: copy it as it is" if (src / "train_log.csv").is_file()
+                else "no run directory (it needs config.json and eval.csv): give a run's folder")
+        raise ValueError(f"{run_dir} is {what}")
+    if dest == src or src in dest.parents or dest in src.parents:
+        raise ValueError(f"keep {run_dir} beside itself, not in it or above it; give another destination than {dest}")
+    config = json.loads((src / "config.json").read_text())
+    if dest.exists() and not overwrite:
+        if not dest.is_dir():
+            raise ValueError(f"{dest} exists and is no folder; give another destination")
+        if any(dest.iterdir()) and not _same_run(dest, config):
+            raise ValueError(f"{dest} holds something else than a copy of this run; give another destination, "
+                             "or --overwrite to replace it")
     if lock_holder(dest) is not None:
         raise ValueError(f"{dest} is being trained ({LOCK}); stop that run first or keep into another folder")
     finished = (src / "summary.json").is_file()
-    newest = _readable_checkpoint(src)
-    if newest is None and not finished:
-        raise ValueError(f"{run_dir} has no readable checkpoint yet, so no step to keep it at; keep it after its "
-                         "first checkpoint (checkpoint_every)")
     keep = (not finished) if checkpoint is None else checkpoint
     tmp = dest.parent / f".{dest.name}.keeping"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        step = None if finished else newest[1]
-        if keep and newest is not None:
-            shutil.copyfile(newest[0], tmp / CHECKPOINTS[0])  # first: the rows below end at its step
-            step = _readable_checkpoint(tmp)[1]  # the copy's (the run may have saved a newer one since)
-        skip = {LOCK, *CHECKPOINTS}
+        step = None
+        if keep or not finished:
+            step = _copy_newest_checkpoint(src, tmp / CHECKPOINTS[0])  # first: the rows below end at its step
+            if step is None and not finished:
+                found = [name for name in CHECKPOINTS if (src / name).is_file()]
+                raise ValueError(f"{run_dir} has no readable checkpoint ({' and '.join(found)} unreadable, probably "
+                                 "truncated), so no step to keep it at" if found else
+                                 f"{run_dir} has no checkpoint yet, so no step to keep it at; keep it after its first "
+                                 "checkpoint (checkpoint_every)")
+            if not keep:
+                (tmp / CHECKPOINTS[0]).unlink(missing_ok=True)
         for path in sorted(src.rglob("*")):
             rel = path.relative_to(src)
-            if path.is_dir() or str(rel) in skip or (path.name.startswith(".") and path.name.endswith(".tmp")):
+            if (path.is_dir() or rel.name.startswith(LOCK) or str(rel) in CHECKPOINTS
+                    or (rel.name.startswith(".") and rel.name.endswith(".tmp"))
+                    or (not finished and str(rel) in FINISH_FILES)):
                 continue
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(path, tmp / rel)
+            try:
+                shutil.copy2(path, tmp / rel)
+            except FileNotFoundError:  # gone meanwhile (a temporary file renamed into place)
+                continue
             if path.suffix == ".csv":
                 _drop_partial_row(tmp / rel)
         if not finished:
             truncate_after(tmp, step)
-            cfg = TrainConfig.from_dict(json.loads((tmp / "config.json").read_text()))
             if (tmp / "dataset" / "episodes.bin").is_file():
+                cfg = TrainConfig.from_dict(config)
                 spec = get_maze(cfg.maze)
                 recorder = TrajectoryRecorder(tmp / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
                 recorder.truncate_after(step)
                 recorder.close()
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.replace(tmp, dest)
+        if dest.exists():  # the old copy moved aside first, so a failure leaves one of the two
+            old = dest.parent / f".{dest.name}.replaced"
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(dest, old)
+            os.replace(tmp, dest)
+            shutil.rmtree(old) if old.is_dir() else old.unlink()
+        else:
+            os.replace(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return {"step": step, "finished": finished, "checkpoint": (dest / CHECKPOINTS[0]).is_file()}
+    palette = config.get("pidcrl", {}).get("checkpoint") if config.get("curriculum") == "pidcrl" else None
+    return {"step": step, "finished": finished, "checkpoint": (dest / CHECKPOINTS[0]).is_file(),
+            "palette": palette or None}
+
+
+def _same_run(kept: Path, config: dict) -> bool:
+    """Whether ``kept`` is a copy of the run with ``config`` (the same config but for its budget)."""
+    try:
+        theirs = json.loads((kept / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return {**theirs, "total_steps": None} == {**config, "total_steps": None}
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:

@@ -623,8 +623,9 @@ def test_truncate_rows_after_keeps_the_header_and_line_ends(tmp_path):
 
 def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run(tmp_path, capsys):
     """``pidcrl keep``: a run directory copied as of its checkpoint (rows and dataset cut there, a
-    row torn by the copy left out, no lock, no older checkpoint) is a record of that step and a run
-    that ``--resume`` finishes like one that was never stopped; a finished run is copied whole."""
+    row torn by the copy and the files of an earlier finish left out, no lock, no older checkpoint)
+    is a record of that step and a run that ``--resume`` finishes like one that was never stopped;
+    a finished run is copied as it ended; another run is not replaced unasked."""
     from pidcrl.run_state import LOCK
 
     reference = tmp_path / "reference"
@@ -636,6 +637,7 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     assert (killed / LOCK).exists() and (killed / "checkpoint.prev.pt").exists()
     with (killed / "curriculum.csv").open("ab") as f:
         f.write(b"6")  # a row half written when the copy reads the file (its step, 6..., within the checkpoint's)
+    shutil.copy(reference / "success.png", killed / "success.png")  # as if left by an earlier finish
     before = snapshot(killed)
 
     kept = tmp_path / "elsewhere" / "seed0"
@@ -643,36 +645,52 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     assert f"kept {killed} at its step 600 in {kept}, with its checkpoint" in capsys.readouterr().out
     assert snapshot(killed) == before  # the source is only read
     assert not (kept / LOCK).exists() and not (kept / "checkpoint.prev.pt").exists()
+    assert not (kept / "success.png").exists()
     assert (kept / "checkpoint.pt").read_bytes() == (killed / "checkpoint.pt").read_bytes()
-    assert [line.split(",")[0] for line in (kept / "eval.csv").read_text().splitlines()[1:]] == [str(s) for s in range(100, 700, 100)]
+    assert [line.split(",")[0] for line in (kept / "eval.csv").read_text().splitlines()[1:]] == \
+        [str(s) for s in range(100, 700, 100)]
     assert (kept / "curriculum.csv").read_bytes().endswith(b"\r\n")
     assert max(int(line.split(",")[0]) for line in (kept / "curriculum.csv").read_text().splitlines()[1:]) <= 600
     for log in (kept / "logs").rglob("*.csv"):
         assert all(int(line.split(",")[0]) <= 600 for line in log.read_text().splitlines() if line[:1].isdigit())
     assert int(load_trajectories(kept / "dataset")["step"].max()) <= 600
 
+    # kept while a checkpoint is being saved: the newest moved to checkpoint.prev.pt, the new one not written yet
+    saving = tmp_path / "saving"
+    shutil.copytree(killed, saving)
+    os.replace(saving / "checkpoint.pt", saving / "checkpoint.prev.pt")
+    assert main(["keep", str(saving), str(tmp_path / "saving-kept"), "--no-checkpoint"]) == 0
+    assert "at its step 600" in capsys.readouterr().out
+    assert not (tmp_path / "saving-kept" / "checkpoint.pt").exists()
+    assert (tmp_path / "saving-kept" / "eval.csv").read_bytes() == (kept / "eval.csv").read_bytes()
+
     train(run_config(), kept, resume=True, progress=False)  # in its new place
     assert curves(kept) == curves(reference)
 
     whole = tmp_path / "whole"
     assert main(["keep", str(reference), str(whole)]) == 0
-    assert "whole, finished" in capsys.readouterr().out
+    assert "as it finished" in capsys.readouterr().out
     assert not (whole / "checkpoint.pt").exists()  # not needed to read a finished run, and large
     assert snapshot(whole) == {k: v for k, v in snapshot(reference).items() if not k.startswith("checkpoint")}
-    assert main(["keep", str(reference), str(whole), "--checkpoint"]) == 0  # a kept run is replaced
+    assert main(["keep", str(reference), str(whole), "--checkpoint"]) == 0  # an earlier copy is replaced
     assert (whole / "checkpoint.pt").is_file()
 
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
-    fresh = tmp_path / "fresh"  # a run still before its first checkpoint
-    fresh.mkdir()
-    for name in ("config.json", "eval.csv"):
-        shutil.copy(reference / name, fresh / name)
+    another = tmp_path / "another"  # another run (another seed), before its first checkpoint
+    another.mkdir()
+    (another / "config.json").write_text(json.dumps({**json.loads((reference / "config.json").read_text()), "seed": 1}))
+    shutil.copy(reference / "eval.csv", another / "eval.csv")
     for args, message in [([str(tmp_path / "other"), str(tmp_path / "x")], "needs config.json and eval.csv"),
-                          ([str(reference), str(tmp_path / "other")], "exists and is no run directory"),
-                          ([str(reference), str(reference / "copy")], "outside itself"),
-                          ([str(fresh), str(tmp_path / "y")], "no readable checkpoint yet")]:
+                          ([str(reference), str(tmp_path / "other")], "holds something else than a copy of this run"),
+                          ([str(reference), str(another)], "--overwrite to replace it"),
+                          ([str(reference), str(reference / "copy")], "not in it or above it"),
+                          ([str(killed), str(tmp_path)], "not in it or above it"),
+                          ([str(another), str(tmp_path / "y")], "no checkpoint yet")]:
         assert main(["keep", *args]) == 2
         assert message in capsys.readouterr().err
     assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
+    assert json.loads((another / "config.json").read_text())["seed"] == 1
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    assert main(["keep", str(reference), str(another), "--overwrite"]) == 0
+    assert json.loads((another / "config.json").read_text())["seed"] == 0 and (another / "summary.json").is_file()
