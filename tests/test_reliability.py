@@ -75,13 +75,19 @@ STOPPER = textwrap.dedent("""
 """)
 
 
+def stopped_run(run: Path, at: int, sig: str) -> subprocess.CompletedProcess:
+    """``pidcrl train`` of :data:`RUN` into ``run``, sent ``sig`` right after its evaluation row at
+    step ``at`` (:data:`STOPPER`)."""
+    return subprocess.run([sys.executable, "-c", STOPPER, str(run), str(at), sig, *RUN], capture_output=True,
+                          text=True, cwd=ROOT)
+
+
 def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     reference = tmp_path / "reference"
     train(run_config(), reference, progress=False)
 
     killed = tmp_path / "killed"
-    proc = subprocess.run([sys.executable, "-c", STOPPER, str(killed), "500", "SIGKILL", *RUN], capture_output=True,
-                          text=True, cwd=ROOT)
+    proc = stopped_run(killed, 500, "SIGKILL")
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert load_run_checkpoint(killed)["step"] == 300
     assert "500," in (killed / "eval.csv").read_text()  # rows past the checkpoint were written...
@@ -101,8 +107,7 @@ def test_sigterm_unwinds_the_run_frees_its_directory_and_resume_finishes_it(tmp_
     from pidcrl.run_state import LOCK, lock_holder
 
     run = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-c", STOPPER, str(run), "500", "SIGTERM", *RUN], capture_output=True,
-                          text=True, cwd=ROOT)
+    proc = stopped_run(run, 500, "SIGTERM")
     assert proc.returncode == 130, proc.stderr[-2000:]
     assert "interrupted: a run stopped here keeps its last checkpoint" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -631,8 +636,7 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     reference = tmp_path / "reference"
     train(run_config(), reference, progress=False)
     killed = tmp_path / "killed"
-    proc = subprocess.run([sys.executable, "-c", STOPPER, str(killed), "700", "SIGKILL", *RUN], capture_output=True,
-                          text=True, cwd=ROOT)
+    proc = stopped_run(killed, 700, "SIGKILL")
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert (killed / LOCK).exists() and (killed / "checkpoint.prev.pt").exists()
     with (killed / "curriculum.csv").open("ab") as f:
