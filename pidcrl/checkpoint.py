@@ -17,11 +17,14 @@ class CheckpointError(RuntimeError):
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Writes ``data`` to a temporary file beside ``path``, fsyncs it and renames it over ``path``."""
+    """Writes ``data`` to a temporary file beside ``path``, fsyncs it and renames it over ``path``;
+    the file keeps the permissions of the one it replaces (a new one: readable by all, ``0o644``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, mode)  # mkstemp's own is 0o600
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -698,3 +698,15 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     assert main(["keep", str(reference), str(another), "--overwrite"]) == 0
     assert json.loads((another / "config.json").read_text())["seed"] == 0 and (another / "summary.json").is_file()
+
+
+def test_atomic_write_replaces_the_file_whole_and_keeps_its_permissions(tmp_path):
+    from pidcrl.checkpoint import atomic_write_bytes
+
+    path = tmp_path / "sub" / "eval.csv"
+    atomic_write_bytes(path, b"step\r\n")
+    assert path.read_bytes() == b"step\r\n" and path.stat().st_mode & 0o777 == 0o644  # readable by all, as a CSV is
+    path.chmod(0o600)
+    atomic_write_bytes(path, b"step\r\n100\r\n")
+    assert path.read_bytes() == b"step\r\n100\r\n" and path.stat().st_mode & 0o777 == 0o600
+    assert sorted(p.name for p in path.parent.iterdir()) == ["eval.csv"]  # no temporary file left
