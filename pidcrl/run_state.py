@@ -33,7 +33,7 @@ from pidcrl.plotting import plot_curriculum_goals, plot_success_curves, stopped_
 from pidcrl.transforms import CurriculumGoal
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINTS", "CURRICULUM_COLUMNS", "EVAL_COLUMNS", "RunParts", "prepare_run_dir",
-           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "keep_run", "truncate_after", "save_run", "append_rows",
+           "check_run_dir", "has_checkpoint", "load_run_checkpoint", "checkpoint_step", "keep_run", "truncate_after", "save_run", "append_rows",
            "eval_row", "curriculum_rows", "solved_reason", "finish_run", "LOCK", "run_lock", "lock_holder", "finished_summary",
            "sigterm_as_interrupt", "INTERRUPTED"]
 
@@ -427,6 +427,17 @@ def _drop_partial_row(path: Path) -> None:
         path.write_bytes(data[:end])
 
 
+def checkpoint_step(path: str | Path) -> tuple[int, str | None] | None:
+    """The step and format of the checkpoint at ``path`` (read memory-mapped, so without its
+    buffers); ``None`` when it is missing or does not load (a torn copy, which a resume passes over
+    for the one before)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+        return int(state["step"]), state.get("format")
+    except Exception:  # noqa: BLE001
+        return None
+
+
 def _copy_newest_checkpoint(run_dir: Path, to: Path) -> int | None:
     """Copies the newest readable checkpoint of ``run_dir`` to ``to`` and returns its step (``None``,
     and no file, if none loads). A run saving one meanwhile is met halfway: :func:`save_run` moves
@@ -436,11 +447,11 @@ def _copy_newest_checkpoint(run_dir: Path, to: Path) -> int | None:
         try:
             with (run_dir / name).open("rb") as f, to.open("wb") as out:
                 shutil.copyfileobj(f, out)
-            return int(torch.load(to, map_location="cpu", weights_only=False, mmap=True)["step"])
         except FileNotFoundError:
             continue
-        except Exception:  # noqa: BLE001  (a torn copy: a resume falls back to the one before, and so does this)
-            continue
+        read = checkpoint_step(to)
+        if read is not None:
+            return read[0]
     to.unlink(missing_ok=True)
     return None
 

@@ -21,7 +21,7 @@ from typing import Sequence
 from pidcrl.config import ConfigError, TrainConfig
 from pidcrl.hardware import cpu_has_bf16
 from pidcrl.report import steps_k
-from pidcrl.run_state import CHECKPOINT_FORMAT, CHECKPOINTS, finished_summary, lock_holder
+from pidcrl.run_state import CHECKPOINT_FORMAT, CHECKPOINTS, checkpoint_step, finished_summary, lock_holder
 
 __all__ = ["RunStatus", "run_status", "find_run_dirs", "statuses_of", "status_table"]
 
@@ -90,18 +90,11 @@ class RunStatus:
 def _checkpoint_step(run_dir: Path) -> tuple[int | None, str | None]:
     """The step of the newest readable checkpoint (what ``--resume`` continues from), and the
     format of one this pidcrl does not resume (else ``None``)."""
-    import torch
-
     for name in CHECKPOINTS:
-        path = run_dir / name
-        if not path.is_file():
-            continue
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-            step, fmt = int(state["step"]), state.get("format")
-        except Exception:  # noqa: BLE001  (a torn copy: resume falls back to the one before, so does this)
-            continue
-        return step, (None if fmt == CHECKPOINT_FORMAT else str(fmt))
+        read = checkpoint_step(run_dir / name)
+        if read is not None:
+            step, fmt = read
+            return step, (None if fmt == CHECKPOINT_FORMAT else str(fmt))
     return None, None
 
 
