@@ -567,12 +567,13 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
 
 
 def _same_run(kept: Path, config: dict) -> bool:
-    """Whether ``kept`` is a copy of the run with ``config`` (the same config but for its budget)."""
+    """Whether ``kept`` is a copy of the run with ``config``: the same run as ``--resume`` takes it
+    (:func:`_check_same_run`: equal but for the budget and other curricula's settings)."""
     try:
-        theirs = json.loads((kept / "config.json").read_text())
-    except (OSError, ValueError):
+        _check_same_run(json.loads((kept / "config.json").read_text()), config, kept)
+    except (OSError, ValueError):  # ConfigError included: another run, or no readable config
         return False
-    return {**theirs, "total_steps": None} == {**config, "total_steps": None}
+    return True
 
 
 def save_run(run_dir: Path, cfg: TrainConfig, parts: RunParts, step: int, counters: dict) -> None:
