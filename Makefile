@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $(STAMP)
 
-# the test extra (pytest, hypothesis, and diffusers and ray for the two tests that check against them)
+# the test extra (pytest, pytest-xdist, hypothesis, and diffusers and ray for the two tests that check against them)
 # only for the tests: `make demo` does without
 $(TESTED): $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
@@ -30,8 +30,11 @@ demo: setup
 	$(BIN)/python recipes/point_umaze.py pidcrl --steps 5000 --out runs/demo --overwrite \
 		--set agent.hidden=256,256 --set agent.batch_size=256
 
+# one pytest worker a core (pytest-xdist), each test file on one worker, so that a file's
+# module-scoped fixtures are built once; PYTEST_WORKERS=0 runs the suite in this process
+PYTEST_WORKERS ?= auto
 test: $(TESTED)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile tests
 
 bench: setup
 	$(BIN)/python benchmarks/throughput.py
