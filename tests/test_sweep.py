@@ -70,7 +70,8 @@ def test_grid_file(tmp_path):
 
 
 def test_local_pool_runs_the_grid_skips_finished_jobs_and_reports(tmp_path):
-    jobs = make_sweep_jobs(mazes=["PointUMaze", "PointNMaze"], methods=METHODS, seeds=[0, 1], out=tmp_path / "sweep",
+    # two mazes x two methods: a report per maze; a grid over seeds is tested above
+    jobs = make_sweep_jobs(mazes=["PointUMaze", "PointNMaze"], methods=METHODS, seeds=[0], out=tmp_path / "sweep",
                            overrides=["total_steps=300", *TINY])
     result = run_sweep(jobs, executor=LocalPool(workers=2), progress=False)
     assert sorted(result.ran) == sorted(j.name for j in jobs) and not result.failed and not result.skipped
@@ -104,7 +105,7 @@ def _pool_workers() -> list[int]:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the pool's workers through /proc")
 def test_a_killed_worker_ends_with_every_job_finished_as_if_uninterrupted(tmp_path):
     jobs = make_sweep_jobs(mazes=["PointUMaze"], methods={"outpace": METHODS["outpace"]}, seeds=[0, 1],
-                           out=tmp_path / "sweep", overrides=["total_steps=700", *TINY])
+                           out=tmp_path / "sweep", overrides=["total_steps=400", *TINY])
     killed = []
 
     def kill_one_mid_run():

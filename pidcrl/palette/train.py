@@ -148,7 +148,15 @@ def train_palette(
     net = palette.network.train()
     ema = copy.deepcopy(net).eval().requires_grad_(False)
     palette.network = ema
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # the parameter lists are taken once: walking the modules for them at every step cost about
+    # as much as the step's convolutions on a small network
+    params, ema_params = list(net.parameters()), list(ema.parameters())
+    buffers = list(zip(ema.buffers(), net.buffers(), strict=True))
+    # fused AdamW: one kernel over all parameters, where the default on the CPU loops over them in
+    # Python (docs/benchmarks.md section 5); a checkpoint written before it resumes with the
+    # optimiser it was written with (its parameter group says so)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                            fused=True if device.type in ("cpu", "cuda") else None)
     state = _prepare(out, cfg, resume=resume, overwrite=overwrite)
     gen = torch.Generator().manual_seed(cfg.seed)  # the data order (and everything, on the CPU)
     # on another device, masks and noise come from a generator there (on the CPU: the same one)
@@ -199,13 +207,13 @@ def train_palette(
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
                 opt.step()
                 step += 1
                 decay = min(cfg.ema_decay, (1 + step) / (10 + step))
                 with torch.no_grad():
-                    torch._foreach_lerp_(list(ema.parameters()), list(net.parameters()), 1 - decay)
-                    for b_ema, b in zip(ema.buffers(), net.buffers(), strict=True):
+                    torch._foreach_lerp_(ema_params, params, 1 - decay)
+                    for b_ema, b in buffers:
                         b_ema.copy_(b)
                 running = loss.item() if step == 1 else 0.98 * running + 0.02 * loss.item()
                 if bar is not None:
