@@ -148,8 +148,8 @@ def train_palette(
     net = palette.network.train()
     ema = copy.deepcopy(net).eval().requires_grad_(False)
     palette.network = ema
-    # the parameter lists are taken once: walking the modules for them at every step cost about
-    # as much as the step's convolutions on a small network
+    # the parameter lists are taken once: walking the modules for them at every step took about
+    # 5 % of a step of a small network (docs/benchmarks.md section 5)
     params, ema_params = list(net.parameters()), list(ema.parameters())
     buffers = list(zip(ema.buffers(), net.buffers(), strict=True))
     # fused AdamW: one kernel over all parameters, where the default on the CPU loops over them in
