@@ -178,11 +178,16 @@ def make_parser() -> argparse.ArgumentParser:
                             description="Copies RUN_DIR to DEST without its lock and older checkpoint. An unfinished "
                             "run (it may be training) is copied as of its newest checkpoint: that checkpoint, the CSV "
                             "rows and recorded dataset up to its step; a finished run as it ended, without its "
-                            "checkpoint unless --checkpoint. An earlier copy of the same run at DEST is replaced.")
+                            "checkpoint unless --checkpoint. An earlier copy of the same run at DEST is replaced; "
+                            "with --rows-only its checkpoint stays.")
     p_keep.add_argument("run", type=Path, metavar="RUN_DIR")
     p_keep.add_argument("dest", type=Path, metavar="DEST")
     p_keep.add_argument("--checkpoint", action=argparse.BooleanOptionalAction, default=None,
                         help="keep checkpoint.pt (default: only for an unfinished run)")
+    p_keep.add_argument("--rows-only", action="store_true",
+                        help="copy an unfinished run's rows and keep the checkpoint of the earlier copy at DEST, "
+                        "which --resume then continues from (a repository's history grows by the checkpoint "
+                        "only when it is kept with it)")
     p_keep.add_argument("--overwrite", action="store_true", help="replace DEST even if it holds another run")
 
     p_results = sub.add_parser("results", help="regenerate every report of a results manifest and the tables "
@@ -276,10 +281,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "keep":
             from pidcrl.run_state import keep_run
 
-            kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint, overwrite=args.overwrite)
+            kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint, rows_only=args.rows_only,
+                            overwrite=args.overwrite)
             at = "as it finished" if kept["finished"] else f"at its step {kept['step']:,}"
             size = (args.dest / "checkpoint.pt").stat().st_size / 2**20 if kept["checkpoint"] else 0
-            print(f"kept {args.run} {at} in {args.dest}" + (f", with its checkpoint ({size:.1f} MiB)" if kept["checkpoint"] else ""))
+            if args.rows_only:
+                print(f"kept the rows of {args.run} to its step {kept['step']:,} in {args.dest}, which resumes from "
+                      f"its earlier checkpoint at step {kept['resumes_at']:,}")
+            else:
+                print(f"kept {args.run} {at} in {args.dest}"
+                      + (f", with its checkpoint ({size:.1f} MiB)" if kept["checkpoint"] else ""))
             if kept["palette"] and kept["checkpoint"]:
                 print(f"note: it resumes where its Palette model is at pidcrl.checkpoint={kept['palette']}")
         elif args.command == "status":

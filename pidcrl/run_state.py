@@ -461,7 +461,7 @@ FINISH_FILES = ("summary.json", "success.png", "curriculum.png")
 
 
 def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None = None,
-             overwrite: bool = False) -> dict:
+             rows_only: bool = False, overwrite: bool = False) -> dict:
     """Copies a run directory to keep it (in a repository, on another disk) as of one checkpoint,
     so that the copy is both a consistent record and, with its checkpoint, a run that
     ``--resume`` continues elsewhere.
@@ -476,6 +476,12 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
     A PIDCRL run given its own Palette model (``pidcrl.checkpoint``) resumes only where that file
     is at the same path: the result names it.
 
+    With ``rows_only`` an unfinished run's rows are copied as above while the checkpoint of an
+    earlier copy at ``dest`` stays: the copy is then a record of the newer step and, like a run
+    killed after that older checkpoint, a run that ``--resume`` continues from it (redoing the
+    steps between). A long run kept often so adds its checkpoint (tens of MB) to a repository's
+    history only when it is kept with it.
+
     Args:
         run_dir: the run directory (``config.json`` and ``eval.csv``); it may be training.
         dest: the run directory to write. An earlier copy of the same run (its ``config.json``
@@ -484,17 +490,23 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
         checkpoint: keep ``checkpoint.pt`` (its size grows with the replay buffer: 43 MB at 243k
             steps of a Spiral run with the reference's agent); by default only for an unfinished
             run, which needs it to be continued.
+        rows_only: copy an unfinished run's rows up to its newest checkpoint and keep the
+            checkpoint of the copy already at ``dest`` (of the same run, at an earlier or the same
+            step) instead of copying the newer one.
         overwrite: replace ``dest`` whatever run it holds.
 
     Returns:
         ``{"step"`` (the checkpoint's the copy ends at; ``None`` for a finished run kept without
-        one), ``"finished"``, ``"checkpoint"`` (whether it was kept), ``"palette"`` (the Palette
-        model a resume needs at its path, or ``None``)``}``.
+        one), ``"finished"``, ``"checkpoint"`` (whether the copy has one), ``"resumes_at"`` (the
+        step of the copy's checkpoint: ``step`` but with ``rows_only``; ``None`` without one),
+        ``"palette"`` (the Palette model a resume needs at its path, or ``None``)``}``.
 
     Raises:
         ValueError: ``run_dir`` is no agent run directory, an unfinished run has no readable
             checkpoint, or ``dest`` is being trained, lies inside ``run_dir`` or holds
-            something else than a copy of this run (without ``overwrite``).
+            something else than a copy of this run (without ``overwrite``); with ``rows_only``:
+            the run is finished, ``checkpoint`` is given too, or ``dest`` holds no readable
+            checkpoint of this run at or before the newest.
     """
     src, dest = Path(run_dir).resolve(), Path(dest).resolve()
     if not (src / "config.json").is_file() or not (src / "eval.csv").is_file():
@@ -513,6 +525,18 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
     if lock_holder(dest) is not None:
         raise ValueError(f"{dest} is being trained ({LOCK}); stop that run first or keep into another folder")
     finished = (src / "summary.json").is_file()
+    kept_checkpoint = None
+    if rows_only:
+        if checkpoint is not None:
+            raise ValueError("give --rows-only or --checkpoint/--no-checkpoint, not both: --rows-only keeps the "
+                             "checkpoint already at DEST")
+        if finished:
+            raise ValueError(f"{run_dir} has finished: keep it without --rows-only (a finished run is copied as it "
+                             "ended)")
+        kept_checkpoint = checkpoint_step(dest / CHECKPOINTS[0]) if _same_run(dest, config) else None
+        if kept_checkpoint is None:
+            raise ValueError(f"{dest} holds no readable checkpoint of this run for --rows-only to keep; keep the run "
+                             "there once with its checkpoint (without --rows-only) first")
     keep = (not finished) if checkpoint is None else checkpoint
     tmp = dest.parent / f".{dest.name}.keeping"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -527,7 +551,10 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
                                  "truncated), so no step to keep it at" if found else
                                  f"{run_dir} has no checkpoint yet, so no step to keep it at; keep it after its first "
                                  "checkpoint (checkpoint_every)")
-            if not keep:
+            if kept_checkpoint is not None and kept_checkpoint[0] > step:
+                raise ValueError(f"{dest} holds a checkpoint at step {kept_checkpoint[0]:,}, after the newest of "
+                                 f"{run_dir} ({step:,}): keep it without --rows-only to replace the copy")
+            if not keep or rows_only:
                 (tmp / CHECKPOINTS[0]).unlink(missing_ok=True)
         for path in sorted(src.rglob("*")):
             rel = path.relative_to(src)
@@ -550,6 +577,8 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
                 recorder = TrajectoryRecorder(tmp / "dataset", maze=spec.name, seed=cfg.seed, horizon=spec.horizon)
                 recorder.truncate_after(step)
                 recorder.close()
+        if rows_only:
+            shutil.copy2(dest / CHECKPOINTS[0], tmp / CHECKPOINTS[0])
         if dest.exists():  # the old copy moved aside first, so a failure leaves one of the two
             old = dest.parent / f".{dest.name}.replaced"
             shutil.rmtree(old, ignore_errors=True)
@@ -562,8 +591,9 @@ def keep_run(run_dir: str | Path, dest: str | Path, *, checkpoint: bool | None =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     palette = config.get("pidcrl", {}).get("checkpoint") if config.get("curriculum") == "pidcrl" else None
-    return {"step": step, "finished": finished, "checkpoint": (dest / CHECKPOINTS[0]).is_file(),
-            "palette": palette or None}
+    has = (dest / CHECKPOINTS[0]).is_file()
+    return {"step": step, "finished": finished, "checkpoint": has,
+            "resumes_at": (kept_checkpoint[0] if rows_only else step) if has else None, "palette": palette or None}
 
 
 def _same_run(kept: Path, config: dict) -> bool:

@@ -630,7 +630,8 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     """``pidcrl keep``: a run directory copied as of its checkpoint (rows and dataset cut there, a
     row torn by the copy and the files of an earlier finish left out, no lock, no older checkpoint)
     is a record of that step and a run that ``--resume`` finishes like one that was never stopped;
-    a finished run is copied as it ended; another run is not replaced unasked."""
+    so is a copy of the rows beside an earlier copy's checkpoint (``--rows-only``); a finished run
+    is copied as it ended; another run is not replaced unasked."""
     from pidcrl.run_state import LOCK
 
     reference = tmp_path / "reference"
@@ -668,10 +669,34 @@ def test_a_kept_copy_of_a_killed_run_resumes_elsewhere_like_an_uninterrupted_run
     assert not (tmp_path / "saving-kept" / "checkpoint.pt").exists()
     assert (tmp_path / "saving-kept" / "eval.csv").read_bytes() == (kept / "eval.csv").read_bytes()
 
+    # --rows-only: the rows to the newest checkpoint's step beside the checkpoint of an earlier copy
+    early = tmp_path / "early"  # the run as it was at its checkpoint at step 300
+    shutil.copytree(killed, early)
+    os.replace(early / "checkpoint.prev.pt", early / "checkpoint.pt")
+    rows = tmp_path / "rows"
+    assert main(["keep", str(early), str(rows)]) == 0
+    assert "at its step 300" in capsys.readouterr().out
+    assert main(["keep", str(killed), str(rows), "--rows-only"]) == 0
+    assert (f"kept the rows of {killed} to its step 600 in {rows}, which resumes from its earlier checkpoint at "
+            "step 300") in capsys.readouterr().out
+    assert (rows / "checkpoint.pt").read_bytes() == (killed / "checkpoint.prev.pt").read_bytes()
+    for name in ("eval.csv", "curriculum.csv"):
+        assert (rows / name).read_bytes() == (kept / name).read_bytes()
+    assert int(load_trajectories(rows / "dataset")["step"].max()) <= 600
+    for args, message in [([str(early), str(kept), "--rows-only"], "after the newest of"),
+                          ([str(killed), str(tmp_path / "fresh"), "--rows-only"], "holds no readable checkpoint"),
+                          ([str(reference), str(whole := tmp_path / "whole"), "--rows-only"], "has finished"),
+                          ([str(killed), str(rows), "--rows-only", "--checkpoint"], "not both")]:
+        assert main(["keep", *args]) == 2
+        assert message in capsys.readouterr().err
+    assert (kept / "checkpoint.pt").read_bytes() == (killed / "checkpoint.pt").read_bytes()
+    assert not (tmp_path / "fresh").exists() and not whole.exists()
+    train(run_config(), rows, resume=True, progress=False)  # from 300, redoing the steps to 600
+    assert curves(rows) == curves(reference)
+
     train(run_config(), kept, resume=True, progress=False)  # in its new place
     assert curves(kept) == curves(reference)
 
-    whole = tmp_path / "whole"
     assert main(["keep", str(reference), str(whole)]) == 0
     assert "as it finished" in capsys.readouterr().out
     assert not (whole / "checkpoint.pt").exists()  # not needed to read a finished run, and large
