@@ -31,10 +31,11 @@ demo: setup
 		--set agent.hidden=256,256 --set agent.batch_size=256
 
 # one pytest worker a core (pytest-xdist), each test file on one worker, so that a file's
-# module-scoped fixtures are built once; PYTEST_WORKERS=0 runs the suite in this process
+# module-scoped fixtures are built once, the slowest files first (tests/conftest.py) so that the
+# workers finish together; PYTEST_WORKERS=0 runs the suite in this process
 PYTEST_WORKERS ?= auto
 test: $(TESTED)
-	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile tests
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder tests
 
 bench: setup
 	$(BIN)/python benchmarks/throughput.py

@@ -9,6 +9,19 @@ import pidcrl  # noqa: F401  (registers the gymnasium ids)
 from pidcrl.mazes import MAZES, MazeSpec
 
 
+# The files that take longest, run first: `make test` gives each pytest-xdist worker whole files
+# (--dist loadfile, in this order with --no-loadscope-reorder), so that the two workers finish
+# together rather than one waiting for the other's last long file (longest first: in a timed run
+# of the suite, 2,347 s on the busier of the two workers in xdist's own order, by number of tests,
+# and 2,149 s in this one, of 4,269 s in all).
+SLOWEST_FILES_FIRST = ("test_reliability.py", "test_palette.py", "test_sweep.py", "test_train.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the others keep their order
+
+
 @pytest.fixture(autouse=True)
 def _denormals_back_on():
     """A training run flushes denormal floats to zero process-wide (``pidcrl.train.seed_run``),
