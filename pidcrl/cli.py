@@ -283,12 +283,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             kept = keep_run(args.run, args.dest, checkpoint=args.checkpoint, rows_only=args.rows_only,
                             overwrite=args.overwrite)
-            at = "as it finished" if kept["finished"] else f"at its step {kept['step']:,}"
-            size = (args.dest / "checkpoint.pt").stat().st_size / 2**20 if kept["checkpoint"] else 0
             if args.rows_only:
                 print(f"kept the rows of {args.run} to its step {kept['step']:,} in {args.dest}, which resumes from "
                       f"its earlier checkpoint at step {kept['resumes_at']:,}")
             else:
+                at = "as it finished" if kept["finished"] else f"at its step {kept['step']:,}"
+                size = (args.dest / "checkpoint.pt").stat().st_size / 2**20 if kept["checkpoint"] else 0
                 print(f"kept {args.run} {at} in {args.dest}"
                       + (f", with its checkpoint ({size:.1f} MiB)" if kept["checkpoint"] else ""))
             if kept["palette"] and kept["checkpoint"]:

@@ -11,9 +11,9 @@ from pidcrl.mazes import MAZES, MazeSpec
 
 # The files that take longest, run first: `make test` gives each pytest-xdist worker whole files
 # (--dist loadfile, in this order with --no-loadscope-reorder), so that the two workers finish
-# together rather than one waiting for the other's last long file (longest first: in a timed run
-# of the suite, 2,347 s on the busier of the two workers in xdist's own order, by number of tests,
-# and 2,149 s in this one, of 4,269 s in all).
+# together rather than one waiting for the other's last long file (xdist's scheduling replayed on
+# the per-file times of a timed run of the suite, 4,269 s in all: 2,347 s on the busier of the two
+# workers in xdist's own order, by number of tests, and 2,149 s in this one; docs/benchmarks.md).
 SLOWEST_FILES_FIRST = ("test_reliability.py", "test_palette.py", "test_sweep.py", "test_train.py")
 
 
