@@ -213,3 +213,33 @@ def test_a_comparison_sets_its_goal_window(tmp_path):
         manifest.write_text(text.replace("goal_window = 2000", f"goal_window = {bad}"))
         with pytest.raises(ResultsError, match="goal_window must be a positive whole number of steps"):
             load_manifest(manifest)
+
+
+def test_run_stretches_table_from_a_run_directory(tmp_path):
+    """benchmarks/run_stretches.py (docs/results.md's table of the Spiral seeds' stretches): per
+    stretch the best success, the distance range, the goals' progress and the goals reached."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("run_stretches", ROOT / "benchmarks" / "run_stretches.py")
+    stretches = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stretches)
+    run = tmp_path / "run"
+    run.mkdir()
+    with open(run / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EVAL_COLUMNS)
+        for step, success, distance in [(1000, 0, 3), (2000, 0.5, 2), (3000, 1, 1), (4000, 0, 4)]:
+            w.writerow([step, success, distance, 100, 0.0, step / 100])
+    with open(run / "curriculum.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CURRICULUM_COLUMNS)
+        # PointUMaze: the start (0, 0) is 0 % along, the goal (0, 8) 100 %; two goals a 1k window
+        for step, (x, y), reached in [(500, (0, 0), 1), (1000, (0, 0), 1), (1500, (0, 0), 0), (2000, (0, 8), 1),
+                                      (2500, (0, 8), 1), (3000, (0, 8), 1), (3500, (0, 8), 0), (4000, (0, 8), 0)]:
+            w.writerow([step, 0, x, y, reached])
+    (run / "config.json").write_text(json.dumps({"maze": "PointUMaze", "curriculum": "outpace"}))
+    lines = stretches.stretch_table({"A": run}, [0, 2000, 4000, 6000], window=1000)
+    assert lines[0] == "| Steps | A: best success | final distance | goals along the maze | goals reached |"
+    assert lines[2:] == ["| 0k-2k | 0.5 | 2.0-3.0 | 0-50 % | 3 of 4 (50-100 %) |",
+                         "| 2k-4k | 1.0 | 1.0-4.0 | 100 % | 2 of 4 (0-100 %) |",
+                         "| 4k-6k | - | - | - | - |"]
