@@ -6,9 +6,10 @@ the training goals the agent reached (in brackets the range of the per-window sh
 only a run directory's ``eval.csv``, ``curriculum.csv`` and ``config.json``, so it runs on the
 copies under ``docs/results/`` as on a run in progress.
 
-docs/results.md's table of the PointSpiralMaze fp32 seeds 1 (edges in thousands of steps):
+For example the first rows of docs/results.md's table of the PointSpiralMaze fp32 seeds 1 (edges
+in thousands of steps; the command beside that table names all of its edges):
 
-    .venv/bin/python benchmarks/run_stretches.py --edges 0 25 40 70 100 120 145 170 \\
+    .venv/bin/python benchmarks/run_stretches.py --edges 0 25 40 70 100 120 145 \\
         --run "PIDCRL(Q)=docs/results/spiral/runs/pidcrl-q-fp32/seed1" \\
         --run "OUTPACE=docs/results/spiral/runs/outpace-fp32/seed1"
 """
@@ -31,21 +32,28 @@ def _span(values: list[float], fmt: str = "{:.0f} %") -> str:
     return lo if lo == hi else f"{lo.removesuffix(' %')}-{hi}"
 
 
-def stretch_cells(run: Path, start: int, end: int, *, window: int = 5000) -> list[str]:
-    """The four cells of ``run`` for the steps in ``(start, end]``; ``-`` where it has no rows there.
+def load_run(run: Path) -> tuple[dict, dict, np.ndarray]:
+    """A run directory's evaluation and curriculum columns, and each curriculum goal's progress."""
+    ev, cu = read_csv_columns(run / "eval.csv"), read_csv_columns(run / "curriculum.csv")
+    spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
+    return ev, cu, spec.path_progress(np.stack([cu["goal_x"], cu["goal_y"]], -1))
+
+
+def stretch_cells(ev: dict, cu: dict, progress: np.ndarray, start: int, end: int, *, window: int = 5000) -> list[str]:
+    """The four cells of a run (:func:`load_run`) for the steps in ``(start, end]``; ``-`` where it
+    has no evaluation there.
 
     Args:
-        run: a run directory.
+        ev: the run's ``eval.csv`` columns.
+        cu: its ``curriculum.csv`` columns.
+        progress: the progress of each of its curriculum goals.
         start: the stretch's first step (exclusive).
         end: its last step (inclusive).
         window: the width of the windows over which the goals' progress and reached share are taken.
     """
-    ev, cu = read_csv_columns(run / "eval.csv"), read_csv_columns(run / "curriculum.csv")
-    spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
     rows = (ev["step"] > start) & (ev["step"] <= end)
     if not rows.any():
         return ["-"] * 4
-    progress = spec.path_progress(np.stack([cu["goal_x"], cu["goal_y"]], -1))
     along, reached = [], []
     for lo in range(start, end, window):
         sel = (cu["step"] > lo) & (cu["step"] <= lo + window)
@@ -66,10 +74,11 @@ def stretch_table(runs: dict[str, Path], edges: list[int], *, window: int = 5000
     for label in runs:
         head += [f"{label}: best success", "final distance", "goals along the maze", "goals reached"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    loaded = [load_run(run) for run in runs.values()]
     for a, b in itertools.pairwise(edges):
         cells = [f"{a // 1000}k-{b // 1000}k"]
-        for run in runs.values():
-            cells += stretch_cells(run, a, b, window=window)
+        for ev, cu, progress in loaded:
+            cells += stretch_cells(ev, cu, progress, a, b, window=window)
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
