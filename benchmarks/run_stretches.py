@@ -18,13 +18,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 from pathlib import Path
 
 import numpy as np
 
-from pidcrl.mazes import get_maze
-from pidcrl.report import read_csv_columns
+from pidcrl.report import read_csv_columns, read_curriculum_goals
 
 
 def _span(values: list[float], fmt: str = "{:.0f} %") -> str:
@@ -34,9 +32,10 @@ def _span(values: list[float], fmt: str = "{:.0f} %") -> str:
 
 def load_run(run: Path) -> tuple[dict, dict, np.ndarray]:
     """A run directory's evaluation and curriculum columns, and each curriculum goal's progress."""
-    ev, cu = read_csv_columns(run / "eval.csv"), read_csv_columns(run / "curriculum.csv")
-    spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
-    return ev, cu, spec.path_progress(np.stack([cu["goal_x"], cu["goal_y"]], -1))
+    goals = read_curriculum_goals(run)
+    if goals is None:
+        raise SystemExit(f"{run} has no curriculum.csv rows or no config.json: pass a run directory of `pidcrl train`")
+    return read_csv_columns(run / "eval.csv"), *goals
 
 
 def stretch_cells(ev: dict, cu: dict, progress: np.ndarray, start: int, end: int, *, window: int = 5000) -> list[str]:

@@ -231,6 +231,27 @@ def steps_k(step: float) -> str:
     return "0" if step == 0 else (f"{step / 1e6:g}M" if step >= 1e6 else f"{step / 1000:g}k")
 
 
+def read_curriculum_goals(run: Path) -> tuple[dict[str, np.ndarray], np.ndarray] | None:
+    """A run directory's ``curriculum.csv`` columns and each goal's progress along its maze
+    (:meth:`pidcrl.mazes.MazeSpec.path_progress`, the maze named by its ``config.json``).
+
+    Args:
+        run: the run directory.
+
+    Returns:
+        ``(columns, progress)``, or ``None`` when the run has no ``curriculum.csv`` rows or no
+        ``config.json``.
+    """
+    run = Path(run)
+    if not (run / "curriculum.csv").is_file() or not (run / "config.json").is_file():
+        return None
+    cols = read_csv_columns(run / "curriculum.csv")
+    if not cols or not len(cols["step"]):
+        return None
+    spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
+    return cols, spec.path_progress(np.stack([cols["goal_x"], cols["goal_y"]], -1))
+
+
 def goal_window_table(runs: dict[str, Sequence[Path]], *, window: int | None = None) -> list[str]:
     """Where each method's curriculum put its goals and how many its agent reached, per window of
     steps: from the ``curriculum.csv`` beside each ``eval.csv`` (runs without one are left out),
@@ -252,14 +273,10 @@ def goal_window_table(runs: dict[str, Sequence[Path]], *, window: int | None = N
     per_label: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for label, paths in runs.items():
         for p in paths:
-            run = Path(p).parent
-            if not (run / "curriculum.csv").is_file() or not (run / "config.json").is_file():
+            goals = read_curriculum_goals(Path(p).parent)
+            if goals is None:
                 continue
-            cols = read_csv_columns(run / "curriculum.csv")
-            if not cols or not len(cols["step"]):
-                continue
-            spec = get_maze(json.loads((run / "config.json").read_text())["maze"])
-            progress = spec.path_progress(np.stack([cols["goal_x"], cols["goal_y"]], -1))
+            cols, progress = goals
             per_label.setdefault(label, []).append((cols["step"], cols["reached"], progress))
     if not per_label:
         return []
